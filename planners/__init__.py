@@ -1,0 +1,1 @@
+"""Motion planners: each turns commands and time into joint-space setpoints."""
