@@ -1,0 +1,1 @@
+"""tetherd: the motion-control service (loop, state machine, safety, transports, socket server)."""

@@ -1,0 +1,220 @@
+"""The machine: state machine, planner, limits and transports, and the tick that joins them.
+
+One tick, in order: read feedback, update the planner, limit, write, publish (a sequence number that the
+subscribers' own tasks read outside the tick). Commands from clients run on the same event loop between ticks, so
+every change they make lands at a tick boundary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from tether.daemon.loop import TickInfo
+from tether.daemon.plugins import planner_class, transport_class
+from tether.daemon.safety import Limiter, LimitFault
+from tether.daemon.settings import Settings
+from tether.daemon.state import LATCHED, MOVING, Event, IllegalTransition, State, StateMachine
+from tether.daemon.transports.base import AxisBinding, LinkState, Transport
+from tether.planners.base import AxisSpec, Feedback, FloatArray, Job, JobSource, Motion, Planner
+
+log = logging.getLogger(__name__)
+
+MOTION = {State.RUNNING: Motion.FORWARD, State.PAUSED: Motion.HOLD, State.STOPPING: Motion.HOLD,
+          State.REVERSING: Motion.REVERSE}
+
+
+def axis_spec(settings: Settings) -> AxisSpec:
+    rows = [axis.limits() for axis in settings.axes.values()]
+    cols = np.array(rows, dtype=float).T
+    return AxisSpec(
+        names=tuple(settings.axes),
+        units=tuple("mm" if axis.kind == "linear" else "rad" for axis in settings.axes.values()),
+        min_pos=cols[0], max_pos=cols[1], home=cols[2], max_speed=cols[3], max_accel=cols[4])
+
+
+class NotAtRest(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class TransportSlot:
+    transport: Transport
+    indices: np.ndarray  # which machine axes it drives, in binding order
+
+
+class Machine:
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.axes = axis_spec(settings)
+        tolerance = np.array([axis.limits()[5] for axis in settings.axes.values()], dtype=float)
+        self.limiter = Limiter(self.axes, tolerance)
+        planner_cls = planner_class(settings.planner.kind)
+        self.planner: Planner = planner_cls(planner_cls.Options.model_validate(settings.planner.options), self.axes)
+        self.state = StateMachine()
+        self.slots = self._build_transports(settings)
+        self.feedback = Feedback(np.full(len(self.axes.names), np.nan), np.full(len(self.axes.names), np.nan))
+        self.tick_index = 0
+        self.loading = False
+
+    def _build_transports(self, settings: Settings) -> list[TransportSlot]:
+        slots = []
+        names = list(settings.axes)
+        for name, section in settings.transports.items():
+            bound = [(i, AxisBinding(n, settings.axes[n].address, settings.axes[n]))
+                     for i, n in enumerate(names) if settings.axes[n].transport == name]
+            if not bound:
+                continue
+            cls = transport_class(section.kind)
+            transport = cls(name, cls.Options.model_validate(section.options), [b for _, b in bound])
+            slots.append(TransportSlot(transport, np.array([i for i, _ in bound], dtype=int)))
+        return slots
+
+    # ----- lifecycle -------------------------------------------------------------------------------------------
+
+    async def open(self) -> None:
+        for slot in self.slots:
+            await slot.transport.open()
+        self._read_feedback()
+        known = np.isfinite(self.feedback.position)
+        # Start from where the axes really are; an axis with no feedback yet starts from its home position.
+        self.limiter.reset(np.where(known, self.feedback.position, self.axes.home))
+
+    async def close(self) -> None:
+        for slot in self.slots:
+            try:
+                await slot.transport.close()
+            except Exception:
+                log.exception("closing transport %s", slot.transport.name)
+
+    # ----- the tick --------------------------------------------------------------------------------------------
+
+    def _read_feedback(self) -> None:
+        position = np.full(len(self.axes.names), np.nan)
+        velocity = np.full(len(self.axes.names), np.nan)
+        for slot in self.slots:
+            p, v = slot.transport.feedback()
+            position[slot.indices], velocity[slot.indices] = p, v
+        self.feedback = Feedback(position, velocity)
+
+    def tick(self, info: TickInfo) -> None:
+        self.tick_index = info.index
+        dt = info.dt_s
+        self._read_feedback()
+        for slot in self.slots:
+            if slot.transport.state is LinkState.FAULTED and self.state.state not in LATCHED:
+                self.fault(slot.transport.reason or f"transport {slot.transport.name} faulted")
+        state = self.state.state
+        if state in MOVING:
+            try:
+                result = self.planner.step(dt, MOTION[state], self.feedback)
+                out = self.limiter.apply(result.position, dt)
+                if result.finished and self.state.can(Event.FINISHED):
+                    self._finished(state)
+            except LimitFault as exc:
+                self.fault(f"limit: {exc}")
+                out = self.limiter.brake(dt)
+            except Exception as exc:  # a planner bug must stop the machine, not the loop
+                log.exception("planner failed")
+                self.fault(f"planner error: {exc}")
+                out = self.limiter.brake(dt)
+        elif state is State.FAULT:
+            out = self.limiter.brake(dt)
+        else:  # idle, ready, estop: hold still
+            out = self.limiter.freeze()
+        if state is not State.ESTOP:
+            for slot in self.slots:
+                slot.transport.write(out[slot.indices], self.limiter.velocity[slot.indices], dt)
+
+    def _finished(self, state: State) -> None:
+        self.state.fire(Event.FINISHED)
+        if state is not State.REVERSING:  # reverse reaching the start only pauses; a stop or the end ends the job
+            log.info("job %s ended", self.planner.job.name if self.planner.job else "?")
+            self.planner.unload()
+
+    # ----- commands (called between ticks) ---------------------------------------------------------------------
+
+    def fire(self, event: Event) -> tuple[State, State]:
+        """A client's event; returns (previous, new) or raises IllegalTransition."""
+        previous = self.state.state
+        if event is Event.ESTOP:
+            return previous, self.estop("estop requested")
+        if event is Event.CLEAR:
+            return previous, self._clear()
+        if event is Event.START and self.planner.job is None:
+            raise IllegalTransition(previous, event)
+        if event is Event.STOP and previous is State.READY:
+            self.planner.unload()
+        self.state.fire(event)
+        return previous, self.state.state
+
+    def estop(self, reason: str) -> State:
+        """Immediate: the drives are cut before this returns, and the state latches until clear."""
+        for slot in self.slots:
+            try:
+                slot.transport.estop()
+            except Exception:
+                log.exception("estop on transport %s", slot.transport.name)
+        self.limiter.freeze()
+        self.state.fire(Event.ESTOP, reason=reason)
+        log.warning("e-stop: %s", reason)
+        return self.state.state
+
+    def fault(self, reason: str) -> None:
+        if self.state.state not in LATCHED:
+            log.error("fault: %s", reason)
+        self.state.fire(Event.FAULT, reason=reason)
+
+    def _clear(self) -> State:
+        if not self.state.can(Event.CLEAR):
+            raise IllegalTransition(self.state.state, Event.CLEAR)
+        if not self.limiter.at_rest:
+            raise NotAtRest("the axes are still braking; clear once they are at rest")
+        if self.planner.job is not None:
+            # The job stays loaded with its progress (no job state is lost): the planner rejoins it from where
+            # the axes stopped.
+            self.planner.rejoin(self.limiter.position)
+        self.state.fire(Event.CLEAR, job_loaded=self.planner.job is not None)
+        return self.state.state
+
+    async def recover_transports(self) -> None:
+        for slot in self.slots:
+            if slot.transport.state is not LinkState.ACTIVE or self.state.state is State.ESTOP:
+                await slot.transport.recover()
+
+    async def load(self, source: JobSource) -> Job:
+        """Prepare a program in a worker thread, then make it current (between ticks)."""
+        if not self.state.can(Event.LOAD):
+            raise IllegalTransition(self.state.state, Event.LOAD)
+        self.loading = True
+        try:
+            job = await asyncio.to_thread(self.planner.prepare, source)
+        finally:
+            self.loading = False
+        if not self.state.can(Event.LOAD):  # the machine changed state while we were parsing
+            raise IllegalTransition(self.state.state, Event.LOAD)
+        self.planner.begin(job, self.limiter.position)
+        self.state.fire(Event.LOAD)
+        return job
+
+    @property
+    def idle(self) -> bool:
+        """No job and nothing moving: the condition for changes that rebuild the machine."""
+        return self.planner.job is None and self.state.state not in MOVING
+
+    def setpoint_sample(self) -> dict[str, object]:
+        return {"t": time.monotonic(), "tick": self.tick_index, "axes": list(self.axes.names),
+                "position": self.limiter.position.tolist(), "velocity": self.limiter.velocity.tolist()}
+
+    def feedback_sample(self) -> dict[str, object]:
+        fb = self.feedback
+        return {"t": time.monotonic(), "tick": self.tick_index, "axes": list(self.axes.names),
+                "position": _nan_to_none(fb.position), "velocity": _nan_to_none(fb.velocity)}
+
+
+def _nan_to_none(values: FloatArray) -> list[float | None]:
+    return [float(v) if np.isfinite(v) else None for v in values]

@@ -1,0 +1,79 @@
+"""``tetherd [--config FILE] [--socket PATH] [--sim]``: the daemon's command line."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import os
+import socket
+from pathlib import Path
+
+from tether.daemon.logs import setup_logging
+from tether.daemon.server import SocketInUse, bind_unix_socket, lock_socket_path
+from tether.daemon.service import Service
+from tether.daemon.settings import Settings, SettingsError, load_settings, simulated
+from tether.protocol.client import default_socket_path
+
+log = logging.getLogger("tether.daemon")
+
+DEFAULT_CONFIG = "/etc/tether/tether.toml"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="tetherd", description="tether motion-control daemon")
+    parser.add_argument("--config", default=DEFAULT_CONFIG, help=f"settings file (default {DEFAULT_CONFIG})")
+    parser.add_argument("--socket", help="Unix socket to serve (default: $TETHER_SOCKET, then /run/tether/"
+                        "tether.sock, or $XDG_RUNTIME_DIR/tether.sock when not root)")
+    parser.add_argument("--sim", action="store_true", help="drive simulated devices instead of real ones")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    listener = setup_logging("INFO")
+    try:
+        return _run(args)
+    finally:
+        listener.stop()
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        settings = load_settings(Path(args.config))
+    except SettingsError as exc:
+        log.error("invalid settings: %s", exc)
+        return 2
+    if args.sim:
+        settings = simulated(settings)
+    logging.getLogger("tether").setLevel(settings.logging.level)
+    path = args.socket or default_socket_path()
+    try:
+        lock = lock_socket_path(path)
+        sock = bind_unix_socket(path)
+    except SocketInUse as exc:
+        log.error("%s", exc)
+        return 1
+    try:
+        if settings.loop.uvloop:
+            import uvloop
+
+            asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
+        asyncio.run(_serve(settings, args.config, sock, args.sim))
+    finally:
+        sock.close()
+        # The socket goes; the lock file stays (removing it would race a daemon starting right now).
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        os.close(lock)
+    log.info("tetherd stopped")
+    return 0
+
+
+async def _serve(settings: Settings, source: str, sock: socket.socket, sim: bool) -> None:
+    await Service(settings, source, sim=sim).run(sock)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,213 @@
+"""The JSON-RPC 2.0 server on a Unix socket: one JSON object per line.
+
+Each request runs as its own task, so replies may come out of order (clients match them by id) and a slow
+request holds up nobody. Every malformed frame gets an error reply that says what is wrong; nothing a client sends
+can raise out of here into the motion loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import fcntl
+import logging
+import os
+import socket
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from tether.daemon.pubsub import Subscription
+from tether.protocol.errors import ErrorCode, RpcError
+from tether.protocol.framing import FrameTooLarge, decode, encode, read_frame
+from tether.protocol.messages import MethodSpec
+
+log = logging.getLogger(__name__)
+
+#: A client that leaves this much of our output unread is dropped: it is not reading at all.
+MAX_UNREAD_BYTES = 16 << 20
+
+
+@dataclass(eq=False)
+class Connection:
+    writer: asyncio.StreamWriter
+    subscriptions: dict[int, Subscription] = field(default_factory=dict)
+    tasks: set[asyncio.Task[None]] = field(default_factory=set)
+
+    def send(self, message: dict[str, Any]) -> None:
+        if self.writer.is_closing():
+            return
+        if self.writer.transport.get_write_buffer_size() > MAX_UNREAD_BYTES:
+            log.warning("dropping a client that reads nothing")
+            self.writer.close()
+            return
+        self.writer.write(encode(message))
+
+
+Handler = Callable[[BaseModel, Connection], Awaitable[BaseModel]]
+
+
+@dataclass(frozen=True)
+class Route:
+    spec: MethodSpec
+    handler: Handler
+
+
+def _field_errors(exc: ValidationError) -> list[dict[str, str]]:
+    return [{"field": ".".join(map(str, e["loc"])) or "(params)", "message": e["msg"]} for e in exc.errors()]
+
+
+class Server:
+    def __init__(self, routes: dict[str, Route], *, max_frame_bytes: int, max_connections: int) -> None:
+        self.routes = routes
+        self.max_frame_bytes = max_frame_bytes
+        self.max_connections = max_connections
+        self.connections: set[Connection] = set()
+        self._server: asyncio.Server | None = None
+
+    async def start(self, sock: socket.socket) -> None:
+        """Serve on an already bound, listening Unix socket."""
+        def protocol() -> asyncio.StreamReaderProtocol:
+            # Built per connection so that a reloaded max_frame_bytes applies to the next client.
+            return asyncio.StreamReaderProtocol(asyncio.StreamReader(limit=self.max_frame_bytes + 1), self._serve)
+
+        self._server = await asyncio.get_running_loop().create_unix_server(protocol, sock=sock)
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+        for conn in list(self.connections):
+            conn.writer.close()
+            for sub in conn.subscriptions.values():
+                sub.cancel()
+            for task in conn.tasks:
+                task.cancel()
+        if self._server is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        conn = Connection(writer)
+        limit = self.max_frame_bytes
+        if len(self.connections) >= self.max_connections:
+            conn.send(_error(None, RpcError(ErrorCode.BUSY, f"too many connections (limit {self.max_connections})")))
+            writer.close()
+            return
+        self.connections.add(conn)
+        try:
+            while True:
+                try:
+                    frame = await read_frame(reader, limit)
+                except FrameTooLarge as exc:
+                    conn.send(_error(None, RpcError(ErrorCode.INVALID_REQUEST, str(exc), {"limit": exc.limit})))
+                    continue
+                if frame is None:
+                    break
+                if not frame.strip():
+                    continue
+                task = asyncio.get_running_loop().create_task(self._handle(conn, frame))
+                conn.tasks.add(task)
+                task.add_done_callback(conn.tasks.discard)
+        except (ConnectionError, OSError):
+            pass  # the client went away mid-frame
+        finally:
+            self.connections.discard(conn)
+            for sub in conn.subscriptions.values():
+                sub.cancel()
+            # In-flight requests finish (a half-done load is not cut short); their replies go nowhere.
+            writer.close()
+
+    async def _handle(self, conn: Connection, frame: bytes) -> None:
+        request_id: Any = None
+        try:
+            message = decode(frame)
+            if not isinstance(message, dict):
+                raise RpcError(ErrorCode.INVALID_REQUEST, "a request must be a JSON object (batches are not supported)")
+            request_id = message.get("id")
+            if not isinstance(request_id, str | int | type(None)) or isinstance(request_id, bool):
+                request_id = None
+                raise RpcError(ErrorCode.INVALID_REQUEST, "id must be a string, an integer or null")
+            route, params = self._validate(message)
+            result = await route.handler(params, conn)
+            if "id" in message:
+                conn.send({"jsonrpc": "2.0", "id": request_id, "result": result.model_dump(mode="json")})
+        except RpcError as exc:
+            conn.send(_error(request_id, exc))
+        except Exception as exc:
+            log.exception("request failed: %.200r", frame)
+            conn.send(_error(request_id, RpcError(ErrorCode.INTERNAL_ERROR, f"internal error: {exc}")))
+
+    def _validate(self, message: dict[str, Any]) -> tuple[Route, BaseModel]:
+        if message.get("jsonrpc") != "2.0":
+            raise RpcError(ErrorCode.INVALID_REQUEST, 'jsonrpc must be "2.0"', {"field": "jsonrpc"})
+        method = message.get("method")
+        if not isinstance(method, str):
+            raise RpcError(ErrorCode.INVALID_REQUEST, "method must be a string", {"field": "method"})
+        extra = set(message) - {"jsonrpc", "method", "params", "id"}
+        if extra:
+            raise RpcError(ErrorCode.INVALID_REQUEST, f"unknown member(s): {', '.join(sorted(extra))}")
+        route = self.routes.get(method)
+        if route is None:
+            raise RpcError(ErrorCode.METHOD_NOT_FOUND, f"unknown method {method!r}",
+                           {"methods": sorted(self.routes)})
+        raw = message.get("params", {})
+        if not isinstance(raw, dict):
+            raise RpcError(ErrorCode.INVALID_PARAMS, "params must be an object", {"field": "params"})
+        try:
+            params = route.spec.params.model_validate(raw)
+        except ValidationError as exc:
+            errors = _field_errors(exc)
+            raise RpcError(ErrorCode.INVALID_PARAMS, f"{errors[0]['field']}: {errors[0]['message']}",
+                           {"field": errors[0]["field"], "errors": errors}) from None
+        return route, params
+
+
+def _error(request_id: Any, exc: RpcError) -> dict[str, Any]:
+    return {"jsonrpc": "2.0", "id": request_id, "error": exc.to_json()}
+
+
+class SocketInUse(Exception):
+    pass
+
+
+def lock_socket_path(path: str) -> int:
+    """Hold ``path``.lock for the daemon's life, so two daemons starting at once cannot both take the socket."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fd = os.open(path + ".lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise SocketInUse(f"another tetherd is already serving {path}") from None
+    return fd
+
+
+def bind_unix_socket(path: str, mode: int = 0o660) -> socket.socket:
+    """Bind ``path`` (the caller holds its lock): refuse when another daemon answers there, replace a stale
+    socket file left by a crash."""
+    if os.path.exists(path):
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.connect(path)
+        except (ConnectionRefusedError, FileNotFoundError):
+            log.info("removing stale socket %s", path)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+        except OSError as exc:
+            raise SocketInUse(f"{path} exists and is not a usable socket: {exc.strerror}") from None
+        else:
+            raise SocketInUse(f"another tetherd is already serving {path}")
+        finally:
+            probe.close()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        sock.bind(path)
+    except OSError as exc:
+        sock.close()
+        raise SocketInUse(f"cannot bind {path}: {exc.strerror}") from None
+    os.chmod(path, mode)
+    sock.listen(128)
+    sock.setblocking(False)
+    return sock

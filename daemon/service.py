@@ -1,0 +1,351 @@
+"""tetherd as a whole: settings, the machine, the motion loop and the socket server, wired together.
+
+Method handlers live here because each is a few lines that join the protocol to the machine; the machine itself
+knows nothing about JSON-RPC.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import socket
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel
+
+from tether.daemon.loop import MotionLoop, TickInfo
+from tether.daemon.machine import Machine, NotAtRest
+from tether.daemon.pubsub import Subscription, Topics
+from tether.daemon.server import Connection, Route, Server
+from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, simulated, with_value
+from tether.daemon.state import MOVING, Event, IllegalTransition, State, allowed_events
+from tether.planners.base import JobError, JobSource
+from tether.protocol import messages as m
+from tether.protocol.errors import ErrorCode, RpcError
+
+log = logging.getLogger(__name__)
+
+#: Settings sections whose change means building the machine again (transports reopened).
+STRUCTURAL = ("axes", "transports", "planner")
+#: How long SIGTERM waits for a controlled stop before it cuts the drives.
+SHUTDOWN_STOP_S = 10.0
+
+
+class Service:
+    def __init__(self, settings: Settings, source: str, *, sim: bool = False) -> None:
+        self.settings = settings
+        self.sim = sim  # --sim: every settings file read later is simulated too
+        self.source = source
+        self.loaded_at = time.time()
+        self.last_error: str | None = None
+        self.started = time.monotonic()
+        self.machine = Machine(settings)
+        self.loop = MotionLoop(settings.loop.rate_hz, self._tick, gc_in_slack=settings.loop.gc_in_slack)
+        self.topics = self._topics()
+        self.routes = self._routes()
+        self.server = Server(self.routes, max_frame_bytes=settings.server.max_frame_bytes,
+                             max_connections=settings.server.max_connections)
+        self._reload_lock = asyncio.Lock()
+        self._stopping = asyncio.Event()
+
+    def _tick(self, info: TickInfo) -> None:
+        self.machine.tick(info)
+
+    # ----- lifecycle -------------------------------------------------------------------------------------------
+
+    async def run(self, sock: socket.socket, watch: bool = True) -> None:
+        await self.machine.open()
+        await self.server.start(sock)
+        loop = asyncio.get_running_loop()
+        loop.add_signal_handler(signal.SIGTERM, self._stopping.set)
+        loop.add_signal_handler(signal.SIGINT, self._stopping.set)
+        loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(self._reload_logged("SIGHUP")))
+        tasks = [loop.create_task(self.loop.run(), name="motion-loop")]
+        if watch and os.path.exists(self.source):
+            tasks.append(loop.create_task(self._watch_settings(), name="settings-watch"))
+        stopper = loop.create_task(self._stopping.wait())
+        log.info("tetherd ready: %s, %d axes, %g Hz", self.settings.machine.name, len(self.machine.axes.names),
+                 self.loop.rate_hz)
+        done, _ = await asyncio.wait([tasks[0], stopper], return_when=asyncio.FIRST_COMPLETED)
+        if tasks[0] in done:
+            tasks[0].result()  # the loop died: re-raise after cleanup below
+        await self._shutdown(tasks)
+
+    async def _shutdown(self, tasks: list[asyncio.Task[None]]) -> None:
+        log.info("stopping: %s", self.machine.state.state.value)
+        if self.machine.state.can(Event.STOP) and self.machine.state.state in MOVING:
+            self.machine.fire(Event.STOP)
+        deadline = time.monotonic() + SHUTDOWN_STOP_S
+        while self.machine.state.state in MOVING and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        if self.machine.state.state in MOVING:
+            self.machine.estop("shutdown: the controlled stop took too long")
+        self.loop.stop()
+        await self.server.close()
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        await self.machine.close()
+
+    def request_stop(self) -> None:
+        self._stopping.set()
+
+    def _topics(self) -> Topics:
+        # Samplers look the machine up when they run: a settings reload may have replaced it.
+        topics = Topics(lambda: self.machine.tick_index)
+        topics.add("status", lambda: self.status().model_dump(mode="json"))
+        topics.add("setpoints", lambda: self.machine.setpoint_sample())
+        topics.add("feedback", lambda: self.machine.feedback_sample())
+        return topics
+
+    # ----- settings --------------------------------------------------------------------------------------------
+
+    async def _watch_settings(self) -> None:
+        from watchfiles import awatch
+
+        # Watch the folder: editors replace the file by renaming, which a watch on the file itself would lose.
+        folder = os.path.dirname(os.path.abspath(self.source))
+        async for changes in awatch(folder, debounce=200, step=50):
+            if any(os.path.abspath(path) == os.path.abspath(self.source) for _, path in changes):
+                await self._reload_logged("file change")
+
+    async def _reload_logged(self, why: str) -> None:
+        try:
+            result = await self.reload()
+            log.info("settings reloaded (%s): %s", why, ", ".join(result.changed) or "no change")
+        except RpcError as exc:
+            log.error("settings reload (%s) refused: %s", why, exc.message)
+
+    async def reload(self) -> m.ReloadResult:
+        async with self._reload_lock:
+            try:
+                new = await asyncio.to_thread(load_settings, Path(self.source))
+                if self.sim:
+                    new = simulated(new)
+            except SettingsError as exc:
+                self.last_error = str(exc)
+                raise RpcError(ErrorCode.INVALID_SETTINGS, str(exc),
+                               {"file": exc.source, "errors": [{"field": f, "message": r} for f, r in exc.errors]}
+                               ) from None
+            changed, restart = await self._apply(new)
+            self.loaded_at = time.time()
+            self.last_error = None
+            return m.ReloadResult(source=self.source, changed=changed, restart_needed=restart)
+
+    async def _apply(self, new: Settings) -> tuple[list[str], list[str]]:
+        """Make ``new`` the settings in force; refuses idle-only changes while a job is loaded or running."""
+        changes = list(changed_fields(self.settings, new))
+        idle_only = [path for path, flags in changes if not flags.get("live")]
+        if idle_only and not self.machine.idle:
+            message = (f"{', '.join(idle_only)} can only change with the machine idle "
+                       f"(it is {self.machine.state.state.value} with a job loaded); stop the job first")
+            self.last_error = message
+            raise RpcError(ErrorCode.BUSY, message, {"fields": idle_only})
+        if any(path.split(".")[0] in STRUCTURAL for path in idle_only):
+            await self._rebuild(new)
+        if new.loop.rate_hz != self.settings.loop.rate_hz:
+            self.loop.request_rate(new.loop.rate_hz)
+        logging.getLogger("tether").setLevel(new.logging.level)
+        self.server.max_frame_bytes = new.server.max_frame_bytes
+        self.server.max_connections = new.server.max_connections
+        self.settings = new
+        return [p for p, _ in changes], [p for p, flags in changes if flags.get("restart")]
+
+    async def _rebuild(self, new: Settings) -> None:
+        """Swap in a machine built from ``new`` (idle only). If it cannot open, the old one stays."""
+        replacement = Machine(new)
+        old = self.machine
+        await old.close()
+        try:
+            await replacement.open()
+        except Exception as exc:
+            await old.open()
+            raise RpcError(ErrorCode.INVALID_SETTINGS, f"new settings cannot open their transports: {exc}") from None
+        replacement.state = old.state
+        self.machine = replacement
+        self.server.routes = self.routes = self._routes()
+
+    # ----- methods ---------------------------------------------------------------------------------------------
+
+    def _routes(self) -> dict[str, Route]:
+        handlers: dict[str, Callable[..., Awaitable[BaseModel]]] = {
+            "ping": self._ping, "status": self._status, "load": self._load, "start": self._event(Event.START),
+            "pause": self._event(Event.PAUSE), "resume": self._resume, "reverse": self._event(Event.REVERSE),
+            "stop": self._event(Event.STOP), "estop": self._estop, "clear": self._clear, "set": self._set,
+            "settings.get": self._settings_get, "reload": self._reload, "subscribe": self._subscribe,
+            "unsubscribe": self._unsubscribe, "schema": self._schema,
+        }
+        routes = {name: Route(m.METHODS[name], handler) for name, handler in handlers.items()}
+        for name, method in self.machine.planner.methods().items():
+            spec = m.MethodSpec(method.params, method.result, method.access, method.summary)
+            routes[name] = Route(spec, _planner_handler(method.handler))
+        return routes
+
+    def status(self) -> m.StatusResult:
+        machine = self.machine
+        job = machine.planner.job
+        job_status = None
+        if job is not None:
+            reached, duration, rate = machine.planner.progress()
+            job_status = m.JobStatus(name=job.name, progress=min(1.0, reached / duration) if duration > 0 else 1.0,
+                                     elapsed_s=reached, duration_s=duration,
+                                     speed_factor=machine.planner.speed_factor, rate=rate)
+        axes = machine.axes
+        fb = machine.feedback.position
+        return m.StatusResult(
+            machine=self.settings.machine.name, state=machine.state.state, reason=machine.state.reason,
+            allowed=_client_events(machine.state.state), job=job_status,
+            loop=self.loop.stats(),
+            axes=[m.AxisStatus(name=name, unit=axes.units[i], setpoint=float(machine.limiter.position[i]),
+                               velocity=float(machine.limiter.velocity[i]),
+                               feedback=float(fb[i]) if fb[i] == fb[i] else None)
+                  for i, name in enumerate(axes.names)],
+            transports=[m.TransportStatus(name=s.transport.name, kind=s.transport.kind,
+                                          state=s.transport.state.value, reason=s.transport.reason)
+                        for s in machine.slots],
+            settings=m.SettingsStatus(source=self.source, loaded_at=self.loaded_at, last_error=self.last_error),
+            planner={"kind": self.settings.planner.kind, "loading": machine.loading, **machine.planner.snapshot()},
+            uptime_s=time.monotonic() - self.started)
+
+    async def _ping(self, params: BaseModel, conn: Connection) -> m.PingResult:
+        return m.PingResult(monotonic_s=time.monotonic())
+
+    async def _status(self, params: BaseModel, conn: Connection) -> m.StatusResult:
+        return self.status()
+
+    def _event(self, event: Event) -> Callable[[BaseModel, Connection], Awaitable[m.TransitionResult]]:
+        async def handler(params: BaseModel, conn: Connection) -> m.TransitionResult:
+            return self._transition(event)
+
+        return handler
+
+    def _transition(self, event: Event) -> m.TransitionResult:
+        try:
+            previous, state = self.machine.fire(event)
+        except IllegalTransition as exc:
+            raise _illegal(exc) from None
+        log.info("%s: %s -> %s", event.value, previous.value, state.value)
+        return m.TransitionResult(state=state, previous=previous)
+
+    async def _resume(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
+        assert isinstance(params, m.ResumeParams)
+        if params.from_journal:
+            raise RpcError(ErrorCode.NOT_FOUND, "this planner keeps no job journal to resume from")
+        return self._transition(Event.RESUME)
+
+    async def _estop(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
+        assert isinstance(params, m.EstopParams)
+        previous = self.machine.state.state
+        state = self.machine.estop(params.reason)
+        return m.TransitionResult(state=state, previous=previous)
+
+    async def _clear(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
+        machine = self.machine
+        if not machine.state.can(Event.CLEAR):
+            raise _illegal(IllegalTransition(machine.state.state, Event.CLEAR))
+        if not machine.limiter.at_rest:
+            raise RpcError(ErrorCode.BUSY, "the axes are still braking; clear once they are at rest")
+        try:
+            await machine.recover_transports()
+        except Exception as exc:
+            raise RpcError(ErrorCode.FAULT, f"transports did not come back: {exc}") from None
+        try:
+            return self._transition(Event.CLEAR)
+        except NotAtRest as exc:
+            raise RpcError(ErrorCode.BUSY, str(exc)) from None
+
+    async def _load(self, params: BaseModel, conn: Connection) -> m.JobInfo:
+        assert isinstance(params, m.LoadParams)
+        if self.machine.loading:
+            raise RpcError(ErrorCode.BUSY, "another program is being loaded")
+        name = params.name or (os.path.basename(params.path) if params.path else "inline")
+        source = JobSource(name=name, path=params.path, text=params.program)
+        try:
+            job = await self.machine.load(source)
+        except IllegalTransition as exc:
+            raise _illegal(exc) from None
+        except JobError as exc:
+            data: dict[str, Any] = {**exc.data, **({"line": exc.line} if exc.line is not None else {})}
+            raise RpcError(ErrorCode.JOB_ERROR, str(exc), data or None) from None
+        log.info("loaded %s (%.1f s)", job.name, job.duration_s)
+        return m.JobInfo(name=job.name, duration_s=job.duration_s, summary=job.summary())
+
+    async def _set(self, params: BaseModel, conn: Connection) -> m.SetResult:
+        assert isinstance(params, m.SetParams)
+        if params.path == "speed_factor":
+            if not isinstance(params.value, int | float) or isinstance(params.value, bool):
+                raise RpcError(ErrorCode.INVALID_PARAMS, "speed_factor must be a number", {"field": "value"})
+            try:
+                effective = self.machine.planner.set_speed(float(params.value))
+            except JobError as exc:
+                raise RpcError(ErrorCode.INVALID_PARAMS, str(exc), {"field": "value"}) from None
+            return m.SetResult(path=params.path, value=effective)
+        try:
+            new = with_value(self.settings, params.path, params.value)
+        except SettingsError as exc:
+            field, reason = exc.errors[0]
+            raise RpcError(ErrorCode.INVALID_PARAMS, f"{field}: {reason}", {"field": field}) from None
+        await self._apply(new)
+        value: Any = new.model_dump(mode="json")
+        for part in params.path.split("."):
+            value = value[part]
+        return m.SetResult(path=params.path, value=value)
+
+    async def _settings_get(self, params: BaseModel, conn: Connection) -> m.SettingsGetResult:
+        return m.SettingsGetResult(source=self.source, settings=self.settings.model_dump(mode="json"))
+
+    async def _reload(self, params: BaseModel, conn: Connection) -> m.ReloadResult:
+        return await self.reload()
+
+    async def _subscribe(self, params: BaseModel, conn: Connection) -> m.SubscribeResult:
+        assert isinstance(params, m.SubscribeParams)
+        for topic in params.topics:
+            if topic not in self.topics:
+                raise RpcError(ErrorCode.NOT_FOUND, f"no topic {topic!r} (topics: {', '.join(self.topics.names())})",
+                               {"field": "topics"})
+        names = list(dict.fromkeys(params.topics))
+        sub = Subscription(self.topics, names, params.rate_hz, conn.writer)
+        conn.subscriptions[sub.id] = sub
+        return m.SubscribeResult(subscription=sub.id, topics=names)
+
+    async def _unsubscribe(self, params: BaseModel, conn: Connection) -> m.Empty:
+        assert isinstance(params, m.UnsubscribeParams)
+        sub = conn.subscriptions.pop(params.subscription, None)
+        if sub is None:
+            raise RpcError(ErrorCode.NOT_FOUND, f"no subscription {params.subscription} on this connection")
+        sub.cancel()
+        return m.Empty()
+
+    async def _schema(self, params: BaseModel, conn: Connection) -> m.SchemaResult:
+        return m.schema_of({name: route.spec for name, route in self.routes.items()})
+
+
+def _client_events(state: State) -> list[Event]:
+    return [e for e in allowed_events(state) if e is not Event.FINISHED and e is not Event.FAULT]
+
+
+def _illegal(exc: IllegalTransition) -> RpcError:
+    return RpcError(ErrorCode.ILLEGAL_TRANSITION,
+                    f"cannot {exc.event.value} while {exc.state.value}; allowed here: "
+                    f"{', '.join(e.value for e in _client_events(exc.state))}",
+                    {"state": exc.state.value, "event": exc.event.value,
+                     "allowed": [e.value for e in _client_events(exc.state)]})
+
+
+def _planner_handler(handler: Callable[[BaseModel], Awaitable[BaseModel]]
+                     ) -> Callable[[BaseModel, Connection], Awaitable[BaseModel]]:
+    async def route(params: BaseModel, conn: Connection) -> BaseModel:
+        try:
+            return await handler(params)
+        except JobError as exc:
+            raise RpcError(ErrorCode.JOB_ERROR, str(exc), exc.data or None) from None
+
+    return route

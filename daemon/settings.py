@@ -1,0 +1,216 @@
+"""Settings: one TOML file, validated whole by pydantic before anything changes.
+
+Every field name carries its unit. Fields marked ``live`` may change while a job runs (they apply at the next tick
+boundary); every other field needs the machine idle, and a reload that changes one during a job is refused.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+LIVE: dict[str, Any] = {"live": True}
+#: Accepted at any time, but only read at start-up: the reply says a restart is needed.
+RESTART: dict[str, Any] = {"live": True, "restart": True}
+
+
+class Model(BaseModel):
+    """Base for every settings table: unknown keys are errors (a key nobody reads is a typo)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MachineSection(Model):
+    name: str = Field("tether", json_schema_extra=LIVE)
+    description: str = Field("", json_schema_extra=LIVE)
+
+
+class LoopSection(Model):
+    rate_hz: float = Field(250.0, ge=50.0, le=1000.0, description="motion loop rate")
+    uvloop: bool = Field(True, description="run the event loop on uvloop", json_schema_extra=RESTART)
+    gc_in_slack: bool = Field(True, description="collect garbage between ticks, never inside one")
+
+
+class ServerSection(Model):
+    max_frame_bytes: int = Field(1 << 20, ge=1024, le=64 << 20, json_schema_extra=LIVE)
+    max_connections: int = Field(256, ge=1, le=4096, json_schema_extra=LIVE)
+    status_rate_hz: float = Field(20.0, gt=0.0, le=1000.0, json_schema_extra=LIVE)
+
+
+class LoggingSection(Model):
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", json_schema_extra=LIVE)
+
+
+class LinearAxis(Model):
+    """An axis measured in millimetres (a cable length, a carriage)."""
+
+    kind: Literal["linear"] = "linear"
+    transport: str = "sim"
+    address: int | str | None = None
+    min_mm: float
+    max_mm: float
+    home_mm: float = 0.0
+    max_speed_mm_s: float = Field(gt=0.0)
+    max_accel_mm_s2: float = Field(gt=0.0)
+    max_tracking_error_mm: float = Field(1.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _range(self) -> LinearAxis:
+        _check_range(self.min_mm, self.max_mm, self.home_mm, "mm")
+        return self
+
+    def limits(self) -> tuple[float, float, float, float, float, float]:
+        return (self.min_mm, self.max_mm, self.home_mm, self.max_speed_mm_s, self.max_accel_mm_s2,
+                self.max_tracking_error_mm)
+
+
+class RotaryAxis(Model):
+    """An axis measured in radians (a servo joint, a lidar head)."""
+
+    kind: Literal["rotary"] = "rotary"
+    transport: str = "sim"
+    address: int | str | None = None
+    min_rad: float
+    max_rad: float
+    home_rad: float = 0.0
+    max_speed_rad_s: float = Field(gt=0.0)
+    max_accel_rad_s2: float = Field(gt=0.0)
+    max_tracking_error_rad: float = Field(0.05, gt=0.0)
+
+    @model_validator(mode="after")
+    def _range(self) -> RotaryAxis:
+        _check_range(self.min_rad, self.max_rad, self.home_rad, "rad")
+        return self
+
+    def limits(self) -> tuple[float, float, float, float, float, float]:
+        return (self.min_rad, self.max_rad, self.home_rad, self.max_speed_rad_s, self.max_accel_rad_s2,
+                self.max_tracking_error_rad)
+
+
+def _check_range(low: float, high: float, home: float, unit: str) -> None:
+    if not low < high:
+        raise ValueError(f"min_{unit} ({low}) must be below max_{unit} ({high})")
+    if not low <= home <= high:
+        raise ValueError(f"home_{unit} ({home}) must lie within [{low}, {high}]")
+
+
+Axis = Annotated[LinearAxis | RotaryAxis, Field(discriminator="kind")]
+
+
+class TransportSection(Model):
+    """One transport instance. ``kind`` picks the implementation (entry point ``tether.transports``); the
+    implementation validates ``options`` with its own model."""
+
+    kind: str
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class PlannerSection(Model):
+    """``kind`` picks the planner (entry point ``tether.planners``); it validates ``options`` itself."""
+
+    kind: str = "sweep"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class Settings(Model):
+    machine: MachineSection = MachineSection()
+    loop: LoopSection = LoopSection()
+    server: ServerSection = ServerSection()
+    logging: LoggingSection = LoggingSection()
+    planner: PlannerSection = PlannerSection()
+    transports: dict[str, TransportSection] = Field(
+        default_factory=lambda: {"sim": TransportSection(kind="sim")})
+    axes: dict[str, Axis] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _axes_use_known_transports(self) -> Settings:
+        for name, axis in self.axes.items():
+            if axis.transport not in self.transports:
+                known = ", ".join(sorted(self.transports)) or "none"
+                raise ValueError(f"axes.{name}.transport: no transport named {axis.transport!r} (known: {known})")
+        return self
+
+
+class SettingsError(Exception):
+    """A settings file that cannot be used. ``errors`` lists (field path, reason)."""
+
+    def __init__(self, source: str, errors: list[tuple[str, str]]) -> None:
+        self.source = source
+        self.errors = errors
+        detail = "; ".join(f"{path}: {reason}" if path else reason for path, reason in errors)
+        super().__init__(f"{source}: {detail}")
+
+
+def _path(loc: tuple[int | str, ...]) -> str:
+    return ".".join(str(part) for part in loc)
+
+
+def parse_settings(data: dict[str, Any], source: str = "<settings>") -> Settings:
+    """Validate a settings mapping, including the planner's and transports' own options."""
+    try:
+        settings = Settings.model_validate(data)
+    except ValidationError as exc:
+        raise SettingsError(source, [(_path(e["loc"]), e["msg"]) for e in exc.errors()]) from None
+    from tether.daemon.plugins import validate_plugin_options  # late: plugins import settings
+
+    errors = validate_plugin_options(settings)
+    if errors:
+        raise SettingsError(source, errors)
+    return settings
+
+
+def load_settings(path: Path) -> Settings:
+    """Read and validate the whole file; raises SettingsError naming the file, field and reason."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SettingsError(str(path), [("", f"cannot read: {exc.strerror}")]) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SettingsError(str(path), [("", f"not valid TOML: {exc}")]) from None
+    return parse_settings(data, str(path))
+
+
+def simulated(settings: Settings) -> Settings:
+    """The same machine with every transport replaced by the simulator (``tetherd --sim``)."""
+    sim = {name: TransportSection(kind="sim") for name in settings.transports}
+    return settings.model_copy(update={"transports": sim})
+
+
+def _flags(model: type[BaseModel], name: str) -> dict[str, Any]:
+    extra = model.model_fields[name].json_schema_extra
+    return extra if isinstance(extra, dict) else {}
+
+
+def changed_fields(old: BaseModel, new: BaseModel, prefix: str = "") -> Iterator[tuple[str, dict[str, Any]]]:
+    """Yield (dotted path, flags) for every leaf that differs between two settings of the same model; flags
+    are the field's ``live`` / ``restart`` markers."""
+    for name in type(old).model_fields:
+        before, after = getattr(old, name), getattr(new, name)
+        if before == after:
+            continue
+        path = f"{prefix}{name}"
+        if isinstance(before, BaseModel) and type(before) is type(after):
+            yield from changed_fields(before, after, path + ".")
+        else:
+            yield path, _flags(type(old), name)
+
+
+def with_value(settings: Settings, dotted: str, value: Any) -> Settings:
+    """A copy of ``settings`` with one field replaced, validated whole (for ``set`` on a settings path)."""
+    data = settings.model_dump(mode="python")
+    node: Any = data
+    parts = dotted.split(".")
+    for part in parts[:-1]:
+        if not isinstance(node, dict) or part not in node:
+            raise SettingsError("set", [(dotted, "no such settings field")])
+        node = node[part]
+    if not isinstance(node, dict) or parts[-1] not in node:
+        raise SettingsError("set", [(dotted, "no such settings field")])
+    node[parts[-1]] = value
+    return parse_settings(data, "set")

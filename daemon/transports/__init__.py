@@ -1,0 +1,1 @@
+"""Transports: the adapters between setpoints in axis units and a device's wire protocol."""

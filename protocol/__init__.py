@@ -1,0 +1,1 @@
+"""The tether wire protocol: typed JSON-RPC 2.0 messages, NDJSON framing, the asyncio client and tetherctl."""

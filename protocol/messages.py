@@ -1,0 +1,246 @@
+"""The typed messages of every method: params and result models, and the notification a subscriber receives.
+
+`METHODS` is the registry that the server dispatches on, `tetherctl schema` prints, and the client validates
+against. Planners add their own entries at run time (see tether.planners.base.PlannerMethod).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from tether.protocol.states import Event, State
+
+
+class Message(BaseModel):
+    """Params: a key the daemon does not know is an error (a typo must not be ignored)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class Result(BaseModel):
+    """Results and notifications: a client ignores fields a newer daemon adds."""
+
+    model_config = ConfigDict(extra="ignore")
+
+
+class NoParams(Message):
+    pass
+
+
+class Empty(Result):
+    pass
+
+
+# ----- state changes -------------------------------------------------------------------------------------------
+
+
+class TransitionResult(Result):
+    state: State = Field(description="the state after the event")
+    previous: State = Field(description="the state before the event")
+
+
+class EstopParams(Message):
+    reason: str = Field("estop requested", max_length=500)
+
+
+class ResumeParams(Message):
+    from_journal: bool = Field(False, description="continue an interrupted job from its journal")
+
+
+# ----- jobs ----------------------------------------------------------------------------------------------------
+
+
+class LoadParams(Message):
+    path: str | None = Field(None, description="program file, read by the daemon")
+    program: str | None = Field(None, max_length=1 << 20, description="program text sent inline")
+    name: str | None = Field(None, max_length=200)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> LoadParams:
+        if (self.path is None) == (self.program is None):
+            raise ValueError("give exactly one of path and program")
+        return self
+
+
+class JobInfo(Result):
+    name: str
+    duration_s: float = Field(description="estimated duration at speed factor 1")
+    summary: dict[str, Any] = Field(default_factory=dict, description="planner-specific facts about the job")
+
+
+# ----- status --------------------------------------------------------------------------------------------------
+
+
+class LoopStats(Result):
+    rate_hz: float
+    period_us: float
+    ticks: int
+    late_ticks: int = Field(description="ticks that started after their deadline plus the late threshold")
+    skipped_ticks: int = Field(description="ticks dropped because the loop fell more than a period behind")
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_max_us: float
+    work_p50_us: float
+    work_p99_us: float
+    work_max_us: float
+    gc_collections: int = Field(description="collections run between ticks")
+    gc_in_tick: int = Field(description="collections that happened inside a tick (should stay 0)")
+    event_loop: str
+
+
+class JobStatus(Result):
+    name: str
+    progress: float = Field(ge=0.0, le=1.0)
+    elapsed_s: float = Field(description="path time reached, at speed factor 1")
+    duration_s: float
+    speed_factor: float
+    rate: float = Field(description="current path rate: 1 is nominal speed forward, negative is reverse")
+
+
+class AxisStatus(Result):
+    name: str
+    unit: str
+    setpoint: float
+    velocity: float
+    feedback: float | None
+
+
+class TransportStatus(Result):
+    name: str
+    kind: str
+    state: str
+    reason: str | None
+
+
+class SettingsStatus(Result):
+    source: str
+    loaded_at: float = Field(description="wall-clock time of the last successful load (unix seconds)")
+    last_error: str | None = Field(description="why the last reload was refused, if it was")
+
+
+class StatusResult(Result):
+    machine: str
+    state: State
+    reason: str | None = Field(description="why the machine is in fault or estop")
+    allowed: list[Event] = Field(description="events the current state accepts")
+    job: JobStatus | None
+    loop: LoopStats
+    axes: list[AxisStatus]
+    transports: list[TransportStatus]
+    settings: SettingsStatus
+    planner: dict[str, Any]
+    uptime_s: float
+
+
+# ----- settings ------------------------------------------------------------------------------------------------
+
+
+class SetParams(Message):
+    path: str = Field(min_length=1, max_length=200,
+                      description="speed_factor, or a dotted settings field such as logging.level")
+    value: Any
+
+
+class SetResult(Result):
+    path: str
+    value: Any
+
+
+class SettingsGetResult(Result):
+    source: str
+    settings: dict[str, Any]
+
+
+class ReloadResult(Result):
+    source: str
+    changed: list[str]
+    restart_needed: list[str] = Field(default_factory=list, description="changed fields read only at start-up")
+
+
+# ----- subscriptions -------------------------------------------------------------------------------------------
+
+
+class SubscribeParams(Message):
+    topics: list[str] = Field(min_length=1)
+    rate_hz: float = Field(10.0, gt=0.0, le=1000.0, description="at most this many samples a second per topic")
+
+
+class SubscribeResult(Result):
+    subscription: int
+    topics: list[str]
+
+
+class UnsubscribeParams(Message):
+    subscription: int
+
+
+class Notification(Result):
+    """Sent as the params of method ``notify``: one sample of a topic."""
+
+    subscription: int
+    topic: str
+    sample: dict[str, Any]
+    missed: int = Field(description="samples coalesced away since the previous one on this topic")
+
+
+class PingResult(Result):
+    monotonic_s: float = Field(description="the daemon's monotonic clock, for latency checks")
+
+
+# ----- schema --------------------------------------------------------------------------------------------------
+
+
+class SchemaResult(Result):
+    methods: dict[str, dict[str, Any]]
+    notification: dict[str, Any]
+
+
+Access = Literal["read", "control"]
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    params: type[BaseModel]
+    result: type[BaseModel]
+    access: Access
+    summary: str
+
+
+METHODS: dict[str, MethodSpec] = {
+    "ping": MethodSpec(NoParams, PingResult, "read", "answer at once (latency check)"),
+    "status": MethodSpec(NoParams, StatusResult, "read", "state, job progress, loop timing, axes, transports"),
+    "load": MethodSpec(LoadParams, JobInfo, "control", "load a program; the machine becomes ready"),
+    "start": MethodSpec(NoParams, TransitionResult, "control", "run the loaded job"),
+    "pause": MethodSpec(NoParams, TransitionResult, "control", "decelerate along the path and hold"),
+    "resume": MethodSpec(ResumeParams, TransitionResult, "control", "continue forward"),
+    "reverse": MethodSpec(NoParams, TransitionResult, "control", "retrace the executed path backwards"),
+    "stop": MethodSpec(NoParams, TransitionResult, "control", "decelerate and end the job"),
+    "estop": MethodSpec(EstopParams, TransitionResult, "control", "stop at once; latched until clear"),
+    "clear": MethodSpec(NoParams, TransitionResult, "control", "leave fault or estop"),
+    "set": MethodSpec(SetParams, SetResult, "control", "change a live value (speed_factor, settings fields)"),
+    "settings.get": MethodSpec(NoParams, SettingsGetResult, "read", "the settings in force"),
+    "reload": MethodSpec(NoParams, ReloadResult, "control", "re-read the settings file"),
+    "subscribe": MethodSpec(SubscribeParams, SubscribeResult, "read", "receive topic samples as notifications"),
+    "unsubscribe": MethodSpec(UnsubscribeParams, Empty, "read", "end a subscription"),
+    "schema": MethodSpec(NoParams, SchemaResult, "read", "JSON Schema of every message"),
+}
+
+TOPICS = ("status", "setpoints", "feedback")
+
+
+def schema_of(methods: dict[str, MethodSpec]) -> SchemaResult:
+    return SchemaResult(
+        methods={
+            name: {
+                "summary": spec.summary,
+                "access": spec.access,
+                "params": spec.params.model_json_schema(),
+                "result": spec.result.model_json_schema(),
+            }
+            for name, spec in sorted(methods.items())
+        },
+        notification=Notification.model_json_schema(),
+    )
