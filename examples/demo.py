@@ -1,0 +1,63 @@
+"""``make demo``: start tetherd on a simulated machine, load a program, run it with the live progress bar, and
+stop the daemon cleanly. Everything goes through the real loop, socket protocol and state machine."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+
+
+def tetherctl(socket: str, *args: str) -> int:
+    return subprocess.run([str(BIN / "tetherctl"), "--socket", socket, *args], check=False).returncode
+
+
+def wait_for_daemon(socket: str, daemon: subprocess.Popen[bytes], timeout_s: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if daemon.poll() is not None:
+            raise SystemExit(f"tetherd exited with code {daemon.returncode} before it was ready")
+        probe = subprocess.run([str(BIN / "tetherctl"), "--socket", socket, "ping"], capture_output=True, check=False)
+        if probe.returncode == 0:
+            return
+        time.sleep(0.1)
+    raise SystemExit(f"tetherd did not answer on {socket} within {timeout_s:g} s")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--config", required=True)
+    parser.add_argument("--program", required=True)
+    parser.add_argument("--socket", required=True)
+    args = parser.parse_args()
+    os.makedirs(os.path.dirname(args.socket), exist_ok=True)
+    log_path = Path(args.socket).with_name("tetherd.log")
+    print(f"starting tetherd --sim --config {args.config} (log: {log_path})")
+    with log_path.open("wb") as log:
+        daemon = subprocess.Popen([str(BIN / "tetherd"), "--sim", "--config", args.config, "--socket", args.socket],
+                                  stdout=log, stderr=subprocess.STDOUT)
+    try:
+        wait_for_daemon(args.socket, daemon)
+        result = 0
+        for step in [("load", args.program), ("start", "--follow"), ("status",)]:
+            print(f"\n$ tetherctl {' '.join(step)}")
+            result = tetherctl(args.socket, *step)
+            if result != 0:
+                print(f"tetherctl {step[0]} failed with exit code {result}")
+                break
+    finally:
+        daemon.send_signal(signal.SIGTERM)
+        stopped = daemon.wait(timeout=30)
+    print(f"\ntetherd stopped (exit code {stopped})")
+    if stopped != 0:
+        print(log_path.read_text(errors="replace")[-2000:])
+    return result or stopped
+
+if __name__ == "__main__":
+    raise SystemExit(main())
