@@ -1,0 +1,328 @@
+"""Helpers for the end-to-end tests: tetherd as a subprocess, raw socket connections, polling with a deadline."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Awaitable, Callable, Coroutine
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Protocol, TypeVar
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PRINTER9 = REPO / "examples" / "printer9.toml"
+
+#: How long a daemon may take to answer its first status call.
+READY_TIMEOUT_S = 15.0
+#: SIGTERM waits up to 10 s for a controlled stop (service.SHUTDOWN_STOP_S); give it that and some.
+STOP_TIMEOUT_S = 20.0
+#: sun_path holds 108 bytes including the terminating NUL; keep well clear of it.
+MAX_SOCKET_PATH = 100
+
+T = TypeVar("T")
+
+#: printer9's home positions (mm): cables 1-6 low anchors, 7-9 from the top of the frame.
+HOME_LOW = 1802.776
+HOME_HIGH = 3354.102
+
+
+# ----- the daemon --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Daemon:
+    socket_path: str
+    settings_path: Path
+    stderr_path: Path
+    proc: subprocess.Popen[bytes]
+    stderr_file: IO[bytes]
+    #: Set by a test that makes the daemon exit itself (so teardown does not call that a crash).
+    exit_expected: bool = False
+    cleanup: list[Path] = field(default_factory=list)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stderr(self) -> str:
+        self.stderr_file.flush()
+        try:
+            return self.stderr_path.read_text(encoding="utf-8", errors="replace")
+        except FileNotFoundError:
+            return ""
+
+    def stderr_tail(self, lines: int = 200) -> str:
+        return "\n".join(self.stderr().splitlines()[-lines:])
+
+    def write_settings(self, text: str) -> None:
+        """Replace the settings file atomically (as editors do), so no reload ever reads a half-written file."""
+        tmp = self.settings_path.with_name(self.settings_path.name + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, self.settings_path)
+
+    def settings_text(self) -> str:
+        return self.settings_path.read_text(encoding="utf-8")
+
+    def send_signal(self, sig: signal.Signals) -> None:
+        assert self.alive(), f"tetherd exited with {self.proc.returncode}:\n{self.stderr_tail()}"
+        self.proc.send_signal(sig)
+
+    def wait_exit(self, timeout: float) -> int:
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"tetherd did not exit within {timeout:g} s:\n{self.stderr_tail()}") from None
+
+    def terminate(self) -> list[str]:
+        """SIGTERM, wait, SIGKILL on timeout. Returns what went wrong (empty when it stopped cleanly)."""
+        problems: list[str] = []
+        if self.proc.poll() is not None:
+            if not self.exit_expected:
+                problems.append(f"tetherd ({self.socket_path}) exited on its own with code {self.proc.returncode}")
+        else:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                rc = self.proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+                problems.append(f"tetherd ({self.socket_path}) ignored SIGTERM for {STOP_TIMEOUT_S:g} s; killed")
+            else:
+                if rc != 0:
+                    problems.append(f"tetherd ({self.socket_path}) exited with code {rc} after SIGTERM")
+                elif os.path.exists(self.socket_path):
+                    problems.append(f"tetherd left its socket {self.socket_path} behind after SIGTERM")
+        self.stderr_file.close()
+        for path in self.cleanup:
+            shutil.rmtree(path, ignore_errors=True)
+        return problems
+
+
+class StartDaemon(Protocol):
+    """The ``tetherd`` fixture: ``tetherd(**kwargs)`` is DaemonFactory.start."""
+
+    def __call__(self, **kwargs: Any) -> Daemon: ...
+
+
+def rpc_sync(path: str, method: str, params: dict[str, Any] | None = None, timeout: float = 2.0) -> dict[str, Any]:
+    """One blocking request on a fresh connection (used to probe readiness, outside any event loop)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.settimeout(timeout)
+        sock.connect(path)
+        request = {"jsonrpc": "2.0", "id": 1, "method": method, "params": params or {}}
+        sock.sendall(json.dumps(request).encode() + b"\n")
+        buffer = b""
+        while b"\n" not in buffer:
+            chunk = sock.recv(1 << 16)
+            if not chunk:
+                raise ConnectionError("tetherd closed the connection without replying")
+            buffer += chunk
+    reply: dict[str, Any] = json.loads(buffer.split(b"\n", 1)[0])
+    return reply
+
+
+class DaemonFactory:
+    """Starts daemons in their own folders under ``base`` and stops them all in ``close``."""
+
+    def __init__(self, base: Path, on_start: Callable[[Daemon], None] | None = None) -> None:
+        self.base = base
+        self.on_start = on_start
+        self.daemons: list[Daemon] = []
+
+    def start(
+        self,
+        *,
+        config: Path = PRINTER9,
+        config_text: str | None = None,
+        socket_path: str | None = None,
+        wait: bool = True,
+        sim: bool = True,
+    ) -> Daemon:
+        workdir = self.base / f"d{len(self.daemons)}"
+        workdir.mkdir()
+        settings_path = workdir / "tether.toml"
+        settings_path.write_text(config_text if config_text is not None else config.read_text(encoding="utf-8"),
+                                 encoding="utf-8")
+        cleanup: list[Path] = []
+        if socket_path is None:
+            socket_path = str(workdir / "s.sock")
+            if len(socket_path) > MAX_SOCKET_PATH:
+                short = Path(tempfile.mkdtemp(prefix="t", dir="/tmp"))
+                cleanup.append(short)
+                socket_path = str(short / "s.sock")
+        stderr_path = workdir / "stderr.log"
+        stderr_file = stderr_path.open("wb")
+        command = [sys.executable, "-m", "tether.daemon.main", "--config", str(settings_path), "--socket", socket_path]
+        if sim:
+            command.append("--sim")
+        env = {k: v for k, v in os.environ.items() if k not in ("JOURNAL_STREAM", "TETHER_SOCKET")}
+        proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=stderr_file, stderr=stderr_file,
+                                cwd=workdir, env=env)
+        daemon = Daemon(socket_path, settings_path, stderr_path, proc, stderr_file, cleanup=cleanup)
+        self.daemons.append(daemon)
+        if self.on_start is not None:
+            self.on_start(daemon)
+        if wait:
+            wait_ready(daemon)
+        return daemon
+
+    def close(self) -> list[str]:
+        problems: list[str] = []
+        for daemon in self.daemons:
+            problems += daemon.terminate()
+        return problems
+
+
+def wait_ready(daemon: Daemon, timeout: float = READY_TIMEOUT_S) -> None:
+    deadline = time.monotonic() + timeout
+    last: BaseException | None = None
+    while time.monotonic() < deadline:
+        if daemon.proc.poll() is not None:
+            pytest.fail(f"tetherd exited with code {daemon.proc.returncode} before answering status:\n"
+                        f"{daemon.stderr_tail()}", pytrace=False)
+        try:
+            reply = rpc_sync(daemon.socket_path, "status", timeout=1.0)
+        except (OSError, ValueError) as exc:
+            last = exc
+        else:
+            if "result" in reply:
+                return
+            last = AssertionError(f"status failed: {reply}")
+        time.sleep(0.05)
+    pytest.fail(f"tetherd did not answer status within {timeout:g} s (last: {last!r}):\n{daemon.stderr_tail()}",
+                pytrace=False)
+
+
+def rss_kib(pid: int) -> int:
+    with open(f"/proc/{pid}/status", encoding="ascii") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    raise AssertionError(f"no VmRSS for pid {pid}")
+
+
+# ----- async helpers -----------------------------------------------------------------------------------------
+
+
+def run(coro: Coroutine[Any, Any, T], timeout: float = 45.0) -> T:
+    """Run a test body on a fresh event loop, failing it (instead of hanging) after ``timeout`` seconds."""
+
+    async def bounded() -> T:
+        async with asyncio.timeout(timeout):
+            return await coro
+
+    return asyncio.run(bounded())
+
+
+async def until(
+    probe: Callable[[], Awaitable[T]],
+    done: Callable[[T], bool],
+    *,
+    timeout: float,
+    what: str,
+    interval: float = 0.02,
+) -> T:
+    """Call ``probe`` until ``done`` holds for its value; fails naming ``what`` and the last value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = await probe()
+        if done(value):
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}; last value: {value!r:.1500}")
+        await asyncio.sleep(interval)
+
+
+class RawConn:
+    """A connection that sends bytes as given and reads whatever comes back, one JSON line at a time."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader = reader
+        self.writer = writer
+        self._ids = 1000
+
+    @classmethod
+    async def open(cls, path: str) -> RawConn:
+        reader, writer = await asyncio.open_unix_connection(path, limit=64 << 20)
+        return cls(reader, writer)
+
+    async def send(self, data: bytes) -> None:
+        self.writer.write(data)
+        await self.writer.drain()
+
+    async def recv(self, timeout: float = 5.0) -> dict[str, Any]:
+        line = await asyncio.wait_for(self.reader.readline(), timeout)
+        if not line:
+            raise ConnectionError("tetherd closed the connection")
+        message: dict[str, Any] = json.loads(line)
+        return message
+
+    async def recv_reply(self, timeout: float = 5.0) -> dict[str, Any]:
+        """The next message that is not a notification."""
+        while True:
+            message = await self.recv(timeout)
+            if message.get("method") != "notify":
+                return message
+
+    async def exchange(self, data: bytes, timeout: float = 5.0) -> dict[str, Any]:
+        await self.send(data)
+        return await self.recv_reply(timeout)
+
+    async def call(self, method: str, params: Any = None, timeout: float = 5.0) -> dict[str, Any]:
+        self._ids += 1
+        request: dict[str, Any] = {"jsonrpc": "2.0", "id": self._ids, "method": method}
+        if params is not None:
+            request["params"] = params
+        reply = await self.exchange(json.dumps(request).encode() + b"\n", timeout)
+        assert reply.get("id") == self._ids, f"reply to {method} has the wrong id: {reply}"
+        return reply
+
+    async def close(self) -> None:
+        self.writer.close()
+        with contextlib.suppress(OSError):
+            await self.writer.wait_closed()
+
+
+def error_of(reply: dict[str, Any]) -> dict[str, Any]:
+    assert "error" in reply and "result" not in reply, f"expected an error reply, got {reply}"
+    error: dict[str, Any] = reply["error"]
+    return error
+
+
+# ----- programs ----------------------------------------------------------------------------------------------
+
+
+def sweep_program(waypoints: list[dict[str, float]], *, name: str = "e2e", repeat: int = 1,
+                  dwell_s: float = 0.0) -> str:
+    """An inline sweep program (TOML): axes left out of a waypoint keep their last value."""
+    lines = [f"name = {json.dumps(name)}", f"repeat = {repeat}", f"dwell_s = {dwell_s!r}"]
+    for waypoint in waypoints:
+        lines += ["", "[[waypoints]]", *(f"{axis} = {value!r}" for axis, value in waypoint.items())]
+    return "\n".join(lines) + "\n"
+
+
+def long_program(name: str = "long", swings: int = 6) -> str:
+    """About 1.1 s a swing at speed factor 1 (7 s by default): cable1 swings 200 mm back and forth, cable7
+    follows."""
+    waypoints = [{"cable1": HOME_LOW + (200.0 if i % 2 == 0 else 0.0),
+                  "cable7": HOME_HIGH - (100.0 if i % 2 == 0 else 0.0)} for i in range(swings)]
+    return sweep_program(waypoints, name=name)
+
+
+def short_program(name: str = "short", cable1: float = HOME_LOW + 50.0) -> str:
+    """Well under a second: one 50 mm move of cable1."""
+    return sweep_program([{"cable1": cable1}], name=name)
