@@ -2,8 +2,9 @@
 
     .venv/bin/python bench/loop.py [--seconds S]
 
-For each rate, the tether loop drives the simulated 9-axis machine running a job; in the same run a bare loop that
-awaits ``asyncio.sleep`` to absolute deadlines does nothing at the same rate. Lateness is reported as a fraction
+For each rate, the tether loop drives the simulated 9-axis machine running a job, with the default spin before each
+deadline and without; in the same run a bare loop that awaits ``asyncio.sleep`` to absolute deadlines does nothing
+at the same rate. Lateness is reported as a fraction
 of the period (p50/p99/max), with overruns (late and skipped ticks), drift and CPU use. Then the tick alone is
 timed with 9, 26 and 100 axes.
 """
@@ -18,11 +19,12 @@ import numpy as np
 
 from bench.common import CpuMeter, percentiles, run_uvloop, running_machine
 from tether.daemon.loop import MotionLoop, TickInfo
+from tether.daemon.settings import LoopSection
 
 
-async def tether_loop(rate_hz: float, seconds: float) -> dict[str, float]:
+async def tether_loop(rate_hz: float, seconds: float, spin_us: float) -> dict[str, float]:
     machine = await running_machine(9, rate_hz)
-    loop = MotionLoop(rate_hz, machine.tick)
+    loop = MotionLoop(rate_hz, machine.tick, spin_us=spin_us)
     task = asyncio.get_running_loop().create_task(loop.run())
     await asyncio.sleep(0.5)  # warm-up, not measured
     loop.reset_stats()
@@ -77,15 +79,18 @@ async def tick_cost(axes: int, ticks: int = 5000) -> np.ndarray:
 
 
 async def main(seconds: float) -> None:
-    print(f"{'loop':<14}{'rate':>6}{'p50':>8}{'p99':>8}{'max':>8}{'late':>6}{'skip':>6}{'drift':>7}{'cpu':>6}"
+    print(f"{'loop':<16}{'rate':>6}{'p50':>8}{'p99':>8}{'max':>8}{'late':>6}{'skip':>6}{'drift':>7}{'cpu':>6}"
           "   (lateness as % of the period; cpu as % of one core)")
+    spin_us = LoopSection().spin_us
     for rate in (250.0, 500.0, 1000.0):
-        ours = await tether_loop(rate, seconds)
-        bare = await bare_loop(rate, seconds)
-        for name, r in (("tether", ours), ("asyncio.sleep", bare)):
-            print(f"{name:<14}{rate:>6.0f}{r['p50']:>8.1%}{r['p99']:>8.1%}{r['max']:>8.1%}{r['late']:>6.0f}"
+        rows = {f"tether spin {spin_us:.0f}": await tether_loop(rate, seconds, spin_us),
+                "tether spin 0": await tether_loop(rate, seconds, 0.0),
+                "asyncio.sleep": await bare_loop(rate, seconds)}
+        for name, r in rows.items():
+            print(f"{name:<16}{rate:>6.0f}{r['p50']:>8.1%}{r['p99']:>8.1%}{r['max']:>8.1%}{r['late']:>6.0f}"
                   f"{r['skipped']:>6.0f}{r['drift']:>7.1f}{r['cpu']:>6.0%}")
-        print(f"{'':<14}{'':>6}  p99 ratio bare/tether: {bare['p99'] / ours['p99']:.1f}x")
+        bare, ours = rows["asyncio.sleep"]["p99"], rows[f"tether spin {spin_us:.0f}"]["p99"]
+        print(f"{'':<22}p99: asyncio.sleep / tether = {bare / ours:.1f}x")
     print(f"\n{'axes':>5}{'tick p50':>10}{'p99':>9}{'per axis':>10}{'of 1 kHz':>10}  (simulated transport, sweep job)")
     base = None
     for axes in (9, 26, 100):

@@ -4,7 +4,8 @@
 
 tetherd runs as its own process on the simulated 9-cable printer with a job running. In the same run a bare
 asyncio Unix-socket echo server (one line in, one line out, in another process) is the peer: the round trip of
-``ping`` and ``status`` is printed beside the echo's. Then 50 clients subscribe to ``status`` at 50 Hz and the
+``ping`` and ``status`` is printed beside the echo's, both timed with the same bare client, and once more through
+tether's own Client library. Then 50 clients subscribe to ``status`` at 50 Hz and the
 loop's overruns during that time are counted.
 """
 
@@ -26,6 +27,7 @@ from bench.common import percentiles, run_uvloop
 from tether.protocol.client import Client
 
 ROOT = Path(__file__).resolve().parent.parent
+ROUNDS = 8
 
 ECHO_SERVER = textwrap.dedent("""
     import asyncio, sys, uvloop
@@ -54,9 +56,10 @@ async def wait_for(path: str, process: subprocess.Popen[bytes]) -> None:
     raise SystemExit(f"nothing answered on {path}")
 
 
-async def echo_round_trips(path: str, n: int) -> np.ndarray:
-    reader, writer = await asyncio.open_unix_connection(path)
-    line = b'{"jsonrpc":"2.0","id":1,"method":"ping"}\n'
+async def raw_round_trips(path: str, method: str, n: int) -> np.ndarray:
+    """The same bare client for both servers: one line out, one line back, so only the server differs."""
+    reader, writer = await asyncio.open_unix_connection(path, limit=1 << 22)
+    line = f'{{"jsonrpc":"2.0","id":1,"method":"{method}"}}\n'.encode()
     samples = np.empty(n, dtype=np.int64)
     for i in range(n):
         t0 = time.perf_counter_ns()
@@ -67,7 +70,7 @@ async def echo_round_trips(path: str, n: int) -> np.ndarray:
     return samples
 
 
-async def rpc_round_trips(client: Client, method: str, n: int) -> np.ndarray:
+async def client_round_trips(client: Client, method: str, n: int) -> np.ndarray:
     samples = np.empty(n, dtype=np.int64)
     for i in range(n):
         t0 = time.perf_counter_ns()
@@ -110,15 +113,23 @@ async def main(requests: int, seconds: float) -> None:
     daemon = subprocess.Popen([sys.executable, "-m", "tether.daemon.main", "--sim", "--config", str(settings),
                                "--socket", tether_path], stderr=subprocess.DEVNULL)
     echo = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, echo_path])
+    # The clients yield the CPU to both servers, as a machine's UI yields to its motion daemon: on 2 cores a busy
+    # client would otherwise measure the scheduler, not the servers.
+    os.nice(10)
     try:
         await wait_for(tether_path, daemon)
         await wait_for(echo_path, echo)
         client = await Client.connect(tether_path)
         await client.call("load", {"path": str(ROOT / "examples/printer9-sweep.toml")})
         await client.call("start")
-        rows = [("echo server", await echo_round_trips(echo_path, requests)),
-                ("tetherd ping", await rpc_round_trips(client, "ping", requests)),
-                ("tetherd status", await rpc_round_trips(client, "status", requests // 4))]
+        samples: dict[str, list[np.ndarray]] = {}
+        for _ in range(ROUNDS):  # interleaved, so that both servers see the same noise
+            for name, measure in (("echo server", raw_round_trips(echo_path, "ping", requests // ROUNDS)),
+                                  ("tetherd ping", raw_round_trips(tether_path, "ping", requests // ROUNDS)),
+                                  ("tetherd status", raw_round_trips(tether_path, "status", requests // ROUNDS // 4)),
+                                  ("ping via Client", client_round_trips(client, "ping", requests // ROUNDS))):
+                samples.setdefault(name, []).append(await measure)
+        rows = [(name, np.concatenate(parts)) for name, parts in samples.items()]
         echo_p99 = percentiles(rows[0][1])[1]
         print(f"{'round trip':<16}{'p50':>9}{'p99':>9}{'max':>9}{'p99 vs echo':>13}   (loop at 500 Hz, job running)")
         for name, samples in rows:

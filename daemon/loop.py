@@ -57,8 +57,11 @@ def _period_ns(rate_hz: float) -> int:
 class MotionLoop:
     """Calls `tick` once per period until `stop`. Use from the event loop's thread only."""
 
-    def __init__(self, rate_hz: float, tick: Callable[[TickInfo], None], *, gc_in_slack: bool = True) -> None:
+    def __init__(self, rate_hz: float, tick: Callable[[TickInfo], None], *, gc_in_slack: bool = True,
+                 spin_us: float = 0.0) -> None:
         self._rate_hz = _check_rate(rate_hz)
+        self.spin_us = spin_us
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._requested_rate: float | None = None
         self._tick = tick
         self._gc_in_slack = gc_in_slack
@@ -103,6 +106,7 @@ class MotionLoop:
             raise RuntimeError("this MotionLoop is already running")
         loop = asyncio.get_running_loop()
         self._event_loop = type(loop).__module__.split(".")[0]
+        self._loop = loop
         if self._stop_requested:
             self._stop_requested = False
             return
@@ -115,7 +119,7 @@ class MotionLoop:
             self._pending_skipped = 0
             self._deadline = time.monotonic_ns()
             self._prev_deadline = self._deadline - self._period
-            self._waker.arm_at(self._deadline)
+            self._arm()
             logger.info("motion loop running at %g Hz on %s (%s)", self._rate_hz, self._event_loop,
                         type(self._waker).__name__)
             await self._done
@@ -153,9 +157,20 @@ class MotionLoop:
 
     # ----- the tick -----------------------------------------------------------------------------------------
 
+    def _arm(self) -> None:
+        """Arm the waker for the next deadline, early by the spin time (at most half a period)."""
+        assert self._waker is not None
+        self._waker.arm_at(self._deadline - min(int(self.spin_us * 1e3), self._period // 2))
+
     def _on_wake(self) -> None:
         if self._done is None or self._done.done():
             return  # stopped between arming and this wake-up
+        if time.monotonic_ns() < self._deadline:
+            # Woken early on purpose: poll from the event loop's ready queue until the deadline. Each pass lets
+            # the loop serve sockets in between, so clients are not held up, at the cost of CPU time.
+            assert self._loop is not None
+            self._loop.call_soon(self._on_wake)
+            return
         try:
             self._step()
         except Exception as exc:
@@ -174,8 +189,7 @@ class MotionLoop:
             self._pending_skipped += missed
             self._index += missed
             self._deadline = deadline + missed * period
-            assert self._waker is not None
-            self._waker.arm_at(self._deadline)
+            self._arm()
             return
 
         dt_s = (deadline - self._prev_deadline) / 1e9
@@ -196,8 +210,7 @@ class MotionLoop:
         self._apply_requested_rate()
         self._index += 1
         self._deadline = deadline + self._period
-        assert self._waker is not None
-        self._waker.arm_at(self._deadline)
+        self._arm()
         if self._gc_in_slack:
             self._collect_in_slack()
 

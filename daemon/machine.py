@@ -102,6 +102,13 @@ class Machine:
         self.feedback = Feedback(position, velocity)
 
     def tick(self, info: TickInfo) -> None:
+        try:
+            self._tick(info)
+        except Exception as exc:  # the last line: a bug in the tick cuts the drives; the loop and daemon go on
+            log.exception("tick %d failed", info.index)
+            self.estop(f"internal error in the tick: {exc}")
+
+    def _tick(self, info: TickInfo) -> None:
         self.tick_index = info.index
         dt = info.dt_s
         self._read_feedback()

@@ -79,7 +79,8 @@ class Limiter:
         if not speed.any():
             return self.position
         time_to_stop = float(np.max(speed / self.axes.max_accel))
-        velocity = self.velocity * max(0.0, 1.0 - dt_s / time_to_stop)
+        # Within one tick of rest (a tiny speed, even a denormal one): stop now.
+        velocity = self.velocity * (1.0 - dt_s / time_to_stop) if time_to_stop > dt_s else np.zeros_like(speed)
         # As in apply, the stored velocity is the realized one: (new position - old position) / dt.
         position = np.clip(self.position + velocity * dt_s, self.axes.min_pos, self.axes.max_pos)
         self.velocity = (position - self.position) / dt_s

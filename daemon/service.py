@@ -21,7 +21,7 @@ from pydantic import BaseModel
 
 from tether.daemon.loop import MotionLoop, TickInfo
 from tether.daemon.machine import Machine, NotAtRest
-from tether.daemon.pubsub import Subscription, Topics
+from tether.daemon.pubsub import Hub, Subscription, Topics
 from tether.daemon.server import Connection, Route, Server
 from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, simulated, with_value
 from tether.daemon.state import MOVING, Event, IllegalTransition, State, allowed_events
@@ -46,8 +46,10 @@ class Service:
         self.last_error: str | None = None
         self.started = time.monotonic()
         self.machine = Machine(settings)
-        self.loop = MotionLoop(settings.loop.rate_hz, self._tick, gc_in_slack=settings.loop.gc_in_slack)
+        self.loop = MotionLoop(settings.loop.rate_hz, self._tick, gc_in_slack=settings.loop.gc_in_slack,
+                               spin_us=settings.loop.spin_us)
         self.topics = self._topics()
+        self.hub = Hub(self.topics)
         self.routes = self._routes()
         self.server = Server(self.routes, max_frame_bytes=settings.server.max_frame_bytes,
                              max_connections=settings.server.max_connections)
@@ -56,6 +58,7 @@ class Service:
 
     def _tick(self, info: TickInfo) -> None:
         self.machine.tick(info)
+        self.hub.after_tick()
 
     # ----- lifecycle -------------------------------------------------------------------------------------------
 
@@ -100,7 +103,7 @@ class Service:
 
     def _topics(self) -> Topics:
         # Samplers look the machine up when they run: a settings reload may have replaced it.
-        topics = Topics(lambda: self.machine.tick_index)
+        topics = Topics(lambda: self.machine.tick_index, lambda: self.machine.planner.topics())
         topics.add("status", lambda: self.status().model_dump(mode="json"))
         topics.add("setpoints", lambda: self.machine.setpoint_sample())
         topics.add("feedback", lambda: self.machine.feedback_sample())
@@ -153,6 +156,7 @@ class Service:
             await self._rebuild(new)
         if new.loop.rate_hz != self.settings.loop.rate_hz:
             self.loop.request_rate(new.loop.rate_hz)
+        self.loop.spin_us = new.loop.spin_us
         logging.getLogger("tether").setLevel(new.logging.level)
         self.server.max_frame_bytes = new.server.max_frame_bytes
         self.server.max_connections = new.server.max_connections
@@ -312,7 +316,7 @@ class Service:
                 raise RpcError(ErrorCode.NOT_FOUND, f"no topic {topic!r} (topics: {', '.join(self.topics.names())})",
                                {"field": "topics"})
         names = list(dict.fromkeys(params.topics))
-        sub = Subscription(self.topics, names, params.rate_hz, conn.writer)
+        sub = Subscription(self.hub, names, params.rate_hz, conn.writer)
         conn.subscriptions[sub.id] = sub
         return m.SubscribeResult(subscription=sub.id, topics=names)
 

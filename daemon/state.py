@@ -88,9 +88,11 @@ class StateMachine:
         if event is Event.CLEAR and job_loaded:
             target = State.READY
         if event in (Event.FAULT, Event.ESTOP):
-            # The first reason is the one that matters: a fault during an e-stop does not overwrite it.
+            reason = reason or event.value
             if self.state not in LATCHED or self.reason is None:
-                self.reason = reason or event.value
+                self.reason = reason
+            elif target is not self.state:  # a fault escalated to an e-stop: keep both, first cause first
+                self.reason = f"{self.reason}; then e-stop: {reason}"
         elif event is Event.CLEAR:
             self.reason = None
         self.state = target

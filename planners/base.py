@@ -156,6 +156,11 @@ class Planner(ABC):
     def methods(self) -> dict[str, PlannerMethod]:
         return {}
 
+    def topics(self) -> dict[str, Callable[[], dict[str, Any]]]:
+        """Extra subscription topics (e.g. ``scan``): name -> sampler, called between ticks at the subscribers'
+        rate, never inside the tick."""
+        return {}
+
     def reconfigure(self, options: BaseModel) -> None:
         """Apply changed options at a tick boundary (the daemon has checked live-ness)."""
         self.options = options

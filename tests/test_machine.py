@@ -141,3 +141,18 @@ def test_clear_after_estop_keeps_the_progress_of_the_job() -> None:
     driver.tick(int(total / driver.period_s))
     assert machine.state.state is State.IDLE
     assert driver.written() == pytest.approx([waypoints[-1]["x"], waypoints[-1]["a"]])
+
+
+def test_an_error_outside_the_planner_cuts_the_drives_and_the_tick_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    driver = running()
+    driver.machine.fault("test")
+
+    def broken(dt_s: float) -> None:
+        raise RuntimeError("brake bug")
+
+    monkeypatch.setattr(driver.machine.limiter, "brake", broken)
+    driver.tick()  # does not raise
+    assert driver.machine.state.state is State.ESTOP
+    assert driver.machine.state.reason == "test; then e-stop: internal error in the tick: brake bug"
+    assert not sim(driver).powered
+    driver.tick(5)
