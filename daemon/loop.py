@@ -33,6 +33,8 @@ MAX_RATE_HZ = 1000.0
 LATE_FRACTION = 0.25
 #: Slack collections need this fraction of a period left before the next deadline.
 GC_SLACK_FRACTION = 0.5
+#: A young collection runs without slack once allocations reach this many times the threshold.
+GC_FORCE_FACTOR = 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -259,7 +261,13 @@ class MotionLoop:
         threshold0, threshold1, threshold2 = self._gc_threshold
         if count0 < threshold0:
             return
-        if self._deadline - time.monotonic_ns() < self._period * GC_SLACK_FRACTION:
+        short_of_slack = self._deadline - time.monotonic_ns() < self._period * GC_SLACK_FRACTION
+        # Ticks that never leave half a period free must not let garbage grow without bound: far over the
+        # threshold, a young collection (cheap) runs anyway, still between ticks.
+        if short_of_slack and count0 < GC_FORCE_FACTOR * threshold0:
+            return
+        if short_of_slack:
+            gc.collect(0)
             return
         generation = 2 if count2 >= threshold2 else 1 if count1 >= threshold1 else 0
         gc.collect(generation)

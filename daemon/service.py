@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel
+from watchfiles import awatch
 
 from tether.daemon.loop import MotionLoop, TickInfo
 from tether.daemon.machine import Machine, NotAtRest
@@ -75,14 +76,18 @@ class Service:
         stopper = loop.create_task(self._stopping.wait())
         log.info("tetherd ready: %s, %d axes, %g Hz", self.settings.machine.name, len(self.machine.axes.names),
                  self.loop.rate_hz)
-        done, _ = await asyncio.wait([tasks[0], stopper], return_when=asyncio.FIRST_COMPLETED)
-        if tasks[0] in done:
-            tasks[0].result()  # the loop died: re-raise after cleanup below
-        await self._shutdown(tasks)
+        await asyncio.wait([tasks[0], stopper], return_when=asyncio.FIRST_COMPLETED)
+        stopper.cancel()
+        died = tasks[0].done() and tasks[0].exception() is not None
+        await self._shutdown(tasks, loop_alive=not died)
+        if died:
+            tasks[0].result()  # re-raise the loop's failure, now that the drives are safe
 
-    async def _shutdown(self, tasks: list[asyncio.Task[None]]) -> None:
+    async def _shutdown(self, tasks: list[asyncio.Task[None]], *, loop_alive: bool) -> None:
         log.info("stopping: %s", self.machine.state.state.value)
-        if self.machine.state.can(Event.STOP) and self.machine.state.state in MOVING:
+        if not loop_alive:  # nothing can run a controlled stop any more
+            self.machine.estop("the motion loop failed")
+        elif self.machine.state.can(Event.STOP) and self.machine.state.state in MOVING:
             self.machine.fire(Event.STOP)
         deadline = time.monotonic() + SHUTDOWN_STOP_S
         while self.machine.state.state in MOVING and time.monotonic() < deadline:
@@ -112,8 +117,6 @@ class Service:
     # ----- settings --------------------------------------------------------------------------------------------
 
     async def _watch_settings(self) -> None:
-        from watchfiles import awatch
-
         # Watch the folder: editors replace the file by renaming, which a watch on the file itself would lose.
         folder = os.path.dirname(os.path.abspath(self.source))
         async for changes in awatch(folder, debounce=200, step=50):

@@ -346,6 +346,21 @@ def test_gc_runs_in_the_slack_never_in_a_tick(run: Runner[Any]) -> None:
     assert gc.get_freeze_count() == 0
 
 
+def test_ticks_without_slack_still_get_their_garbage_collected(run: Runner[Any]) -> None:
+    refs: list[weakref.ref[Cyclic]] = []
+    alive_at_end: list[int] = []
+
+    def body(loop: MotionLoop, info: TickInfo) -> None:
+        refs.append(weakref.ref(make_cycles(500)))
+        time.sleep(0.7 / 200)  # 70 % of the period: never half a period of slack
+        if len(refs) == 150:
+            alive_at_end.append(sum(ref() is not None for ref in refs[:50]))
+
+    loop, _ = run_ticks(run, 200.0, 150, body, gc_in_slack=True)
+    assert loop.stats().gc_in_tick == 0
+    assert alive_at_end == [0]  # early garbage was reclaimed all the same, between ticks
+
+
 def test_without_gc_in_slack_the_collector_is_left_alone_and_measured(run: Runner[Any]) -> None:
     collector_enabled: list[bool] = []
 
