@@ -51,7 +51,7 @@ class Machine:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.axes = axis_spec(settings)
-        tolerance = np.array([axis.limits()[5] for axis in settings.axes.values()], dtype=float)
+        tolerance = np.array([axis.limits().tracking_tolerance for axis in settings.axes.values()], dtype=float)
         self.limiter = Limiter(self.axes, tolerance)
         planner_cls = planner_class(settings.planner.kind)
         self.planner: Planner = planner_cls(planner_cls.Options.model_validate(settings.planner.options), self.axes)

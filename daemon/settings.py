@@ -9,7 +9,7 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -49,12 +49,43 @@ class LoggingSection(Model):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", json_schema_extra=LIVE)
 
 
-class LinearAxis(Model):
-    """An axis measured in millimetres (a cable length, a carriage)."""
+class Limits(NamedTuple):
+    low: float
+    high: float
+    home: float
+    max_speed: float
+    max_accel: float
+    tracking_tolerance: float
 
-    kind: Literal["linear"] = "linear"
+
+class _AxisLimits(Model):
+    """What every axis has; the subclasses name the fields in their unit."""
+
+    UNIT: ClassVar[str]
     transport: str = "sim"
     address: int | str | None = None
+
+    def limits(self) -> Limits:
+        """The axis' limits in its unit, whatever that unit is."""
+        u = self.UNIT
+        return Limits(*(float(getattr(self, name)) for name in (
+            f"min_{u}", f"max_{u}", f"home_{u}", f"max_speed_{u}_s", f"max_accel_{u}_s2", f"max_tracking_error_{u}")))
+
+    @model_validator(mode="after")
+    def _range(self) -> _AxisLimits:
+        low, high, home = self.limits()[:3]
+        if not low < high:
+            raise ValueError(f"min_{self.UNIT} ({low}) must be below max_{self.UNIT} ({high})")
+        if not low <= home <= high:
+            raise ValueError(f"home_{self.UNIT} ({home}) must lie within [{low}, {high}]")
+        return self
+
+
+class LinearAxis(_AxisLimits):
+    """An axis measured in millimetres (a cable length, a carriage)."""
+
+    UNIT = "mm"
+    kind: Literal["linear"] = "linear"
     min_mm: float
     max_mm: float
     home_mm: float = 0.0
@@ -62,44 +93,18 @@ class LinearAxis(Model):
     max_accel_mm_s2: float = Field(gt=0.0)
     max_tracking_error_mm: float = Field(1.0, gt=0.0)
 
-    @model_validator(mode="after")
-    def _range(self) -> LinearAxis:
-        _check_range(self.min_mm, self.max_mm, self.home_mm, "mm")
-        return self
 
-    def limits(self) -> tuple[float, float, float, float, float, float]:
-        return (self.min_mm, self.max_mm, self.home_mm, self.max_speed_mm_s, self.max_accel_mm_s2,
-                self.max_tracking_error_mm)
-
-
-class RotaryAxis(Model):
+class RotaryAxis(_AxisLimits):
     """An axis measured in radians (a servo joint, a lidar head)."""
 
+    UNIT = "rad"
     kind: Literal["rotary"] = "rotary"
-    transport: str = "sim"
-    address: int | str | None = None
     min_rad: float
     max_rad: float
     home_rad: float = 0.0
     max_speed_rad_s: float = Field(gt=0.0)
     max_accel_rad_s2: float = Field(gt=0.0)
     max_tracking_error_rad: float = Field(0.05, gt=0.0)
-
-    @model_validator(mode="after")
-    def _range(self) -> RotaryAxis:
-        _check_range(self.min_rad, self.max_rad, self.home_rad, "rad")
-        return self
-
-    def limits(self) -> tuple[float, float, float, float, float, float]:
-        return (self.min_rad, self.max_rad, self.home_rad, self.max_speed_rad_s, self.max_accel_rad_s2,
-                self.max_tracking_error_rad)
-
-
-def _check_range(low: float, high: float, home: float, unit: str) -> None:
-    if not low < high:
-        raise ValueError(f"min_{unit} ({low}) must be below max_{unit} ({high})")
-    if not low <= home <= high:
-        raise ValueError(f"home_{unit} ({home}) must lie within [{low}, {high}]")
 
 
 Axis = Annotated[LinearAxis | RotaryAxis, Field(discriminator="kind")]

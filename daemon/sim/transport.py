@@ -26,8 +26,8 @@ class SimTransport(Transport):
     def __init__(self, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> None:
         super().__init__(name, options, axes)
         assert isinstance(options, SimOptions)
-        home = np.array([a.settings.limits()[2] for a in axes], dtype=float)
-        max_speed = np.array([a.settings.limits()[3] for a in axes], dtype=float) * options.speed_margin
+        home = np.array([a.settings.limits().home for a in axes], dtype=float)
+        max_speed = np.array([a.settings.limits().max_speed for a in axes], dtype=float) * options.speed_margin
         self.motors = FirstOrderMotors(home, options.time_constant_s, max_speed)
         self.powered = False
 
