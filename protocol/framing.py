@@ -50,8 +50,14 @@ def encode(message: dict[str, Any]) -> bytes:
     return json.dumps(message, separators=(",", ":"), allow_nan=False).encode() + b"\n"
 
 
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
+
+
 def decode(frame: bytes) -> Any:
     try:
-        return json.loads(frame)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return json.loads(frame, parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is a ValueError
         raise RpcError(ErrorCode.PARSE_ERROR, f"not valid JSON: {exc}") from None
+    except RecursionError:
+        raise RpcError(ErrorCode.PARSE_ERROR, "not valid JSON: nested too deeply") from None
