@@ -13,8 +13,8 @@ import os
 import re
 import signal
 import socket
+import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -856,12 +856,9 @@ def test_sigterm_during_a_job_stops_it_and_exits_cleanly(tetherd: StartDaemon) -
     run(body())
 
 
-def test_stale_socket_file_is_replaced(tetherd: StartDaemon, tmp_path: Path) -> None:
-    stale_dir = os.path.join(str(tmp_path), "stale")
-    os.mkdir(stale_dir)
-    path = os.path.join(stale_dir, "s.sock")
-    if len(path) > 100:
-        pytest.skip("tmp_path too long for a socket path")
+def test_stale_socket_file_is_replaced(tetherd: StartDaemon) -> None:
+    # A short folder of its own: AF_UNIX paths end at 107 bytes, and tmp_path can be longer.
+    path = os.path.join(tempfile.mkdtemp(prefix="stale", dir="/tmp"), "s.sock")
     leftover = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     leftover.bind(path)
     leftover.close()  # the file stays, nobody listens: what a crashed daemon leaves behind
