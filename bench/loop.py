@@ -1,12 +1,11 @@
 """Benchmark: the motion loop's timing against a bare asyncio.sleep loop, and tick cost against machine size.
 
-    .venv/bin/python bench/loop.py [--seconds S]
+    .venv/bin/python -m bench.loop [--seconds S]
 
-For each rate, the tether loop drives the simulated 9-axis machine running a job, with the default spin before each
-deadline and without; in the same run a bare loop that awaits ``asyncio.sleep`` to absolute deadlines does nothing
-at the same rate. Lateness is reported as a fraction
-of the period (p50/p99/max), with overruns (late and skipped ticks), drift and CPU use. Then the tick alone is
-timed with 9, 26 and 100 axes.
+For each rate, the tether loop drives the simulated 9-axis machine running a job, with the default (auto) spin
+before each deadline and without; in the same run a bare loop that awaits ``asyncio.sleep`` to absolute deadlines
+does nothing at the same rate. Lateness is reported as a fraction of the period (p50/p99/max), with overruns (late
+and skipped ticks), drift and CPU use. Then the tick alone is timed with 9, 26 and 100 axes.
 """
 
 from __future__ import annotations
@@ -19,10 +18,9 @@ import numpy as np
 
 from bench.common import CpuMeter, percentiles, run_uvloop, running_machine
 from tether.daemon.loop import MotionLoop, TickInfo
-from tether.daemon.settings import LoopSection
 
 
-async def tether_loop(rate_hz: float, seconds: float, spin_us: float) -> dict[str, float]:
+async def tether_loop(rate_hz: float, seconds: float, spin_us: float | None) -> dict[str, float]:
     machine = await running_machine(9, rate_hz)
     loop = MotionLoop(rate_hz, machine.tick, spin_us=spin_us)
     task = asyncio.get_running_loop().create_task(loop.run())
@@ -40,7 +38,7 @@ async def tether_loop(rate_hz: float, seconds: float, spin_us: float) -> dict[st
     return {"p50": stats.lateness_p50_us / period, "p99": stats.lateness_p99_us / period,
             "max": stats.lateness_max_us / period, "late": stats.late_ticks, "skipped": stats.skipped_ticks,
             "drift": stats.ticks + stats.skipped_ticks - elapsed_periods, "cpu": cpu.share,
-            "work_p99_us": stats.work_p99_us}
+            "work_p99_us": stats.work_p99_us, "spin_us": stats.spin_us}
 
 
 async def bare_loop(rate_hz: float, seconds: float) -> dict[str, float]:
@@ -63,7 +61,7 @@ async def bare_loop(rate_hz: float, seconds: float) -> dict[str, float]:
     p50, p99, peak = percentiles(np.array(lateness))
     period = 1e6 / rate_hz
     return {"p50": p50 / period, "p99": p99 / period, "max": peak / period, "late": late, "skipped": skipped,
-            "drift": 0.0, "cpu": cpu.share, "work_p99_us": 0.0}
+            "drift": 0.0, "cpu": cpu.share, "work_p99_us": 0.0, "spin_us": 0.0}
 
 
 async def tick_cost(axes: int, ticks: int = 5000) -> np.ndarray:
@@ -81,16 +79,16 @@ async def tick_cost(axes: int, ticks: int = 5000) -> np.ndarray:
 async def main(seconds: float) -> None:
     print(f"{'loop':<16}{'rate':>6}{'p50':>8}{'p99':>8}{'max':>8}{'late':>6}{'skip':>6}{'drift':>7}{'cpu':>6}"
           "   (lateness as % of the period; cpu as % of one core)")
-    spin_us = LoopSection().spin_us
     for rate in (250.0, 500.0, 1000.0):
-        rows = {f"tether spin {spin_us:.0f}": await tether_loop(rate, seconds, spin_us),
+        rows = {"tether auto": await tether_loop(rate, seconds, None),
                 "tether spin 0": await tether_loop(rate, seconds, 0.0),
                 "asyncio.sleep": await bare_loop(rate, seconds)}
         for name, r in rows.items():
             print(f"{name:<16}{rate:>6.0f}{r['p50']:>8.1%}{r['p99']:>8.1%}{r['max']:>8.1%}{r['late']:>6.0f}"
                   f"{r['skipped']:>6.0f}{r['drift']:>7.1f}{r['cpu']:>6.0%}")
-        bare, ours = rows["asyncio.sleep"]["p99"], rows[f"tether spin {spin_us:.0f}"]["p99"]
-        print(f"{'':<22}p99: asyncio.sleep / tether = {bare / ours:.1f}x")
+        bare, ours = rows["asyncio.sleep"]["p99"], rows["tether auto"]["p99"]
+        print(f"{'':<22}p99: asyncio.sleep / tether = {bare / ours:.1f}x; auto spin settled at "
+              f"{rows['tether auto']['spin_us']:.0f} us")
     print(f"\n{'axes':>5}{'tick p50':>10}{'p99':>9}{'per axis':>10}{'of 1 kHz':>10}  (simulated transport, sweep job)")
     base = None
     for axes in (9, 26, 100):

@@ -33,6 +33,12 @@ MAX_RATE_HZ = 1000.0
 LATE_FRACTION = 0.25
 #: Slack collections need this fraction of a period left before the next deadline.
 GC_SLACK_FRACTION = 0.5
+#: Auto spin: where it starts, how often it is re-learnt (in ticks), from how many wake-ups, with what margin.
+AUTO_SPIN_START_NS = 400_000
+AUTO_SPIN_EVERY = 256
+AUTO_SPIN_SAMPLES = 256
+AUTO_SPIN_MARGIN = 1.5
+AUTO_SPIN_FLOOR_NS = 50_000
 #: A young collection runs without slack once allocations reach this many times the threshold.
 GC_FORCE_FACTOR = 20
 
@@ -60,9 +66,11 @@ class MotionLoop:
     """Calls `tick` once per period until `stop`. Use from the event loop's thread only."""
 
     def __init__(self, rate_hz: float, tick: Callable[[TickInfo], None], *, gc_in_slack: bool = True,
-                 spin_us: float = 0.0) -> None:
+                 spin_us: float | None = 0.0) -> None:
         self._rate_hz = _check_rate(rate_hz)
-        self.spin_us = spin_us
+        self.spin_us = spin_us  # None: learn it from the measured wake-up latency
+        self._spin_ns = AUTO_SPIN_START_NS if spin_us is None else int(spin_us * 1e3)
+        self._armed_ns = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._requested_rate: float | None = None
         self._tick = tick
@@ -152,6 +160,8 @@ class MotionLoop:
             gc_collections=s.gc_collections,
             gc_in_tick=s.gc_in_tick,
             event_loop=self._event_loop,
+            wake_p99_us=s.wake.summary().p99_ns / 1e3,
+            spin_us=min(self._spin_ns, self._period // 2) / 1e3,
         )
 
     def reset_stats(self) -> None:
@@ -162,12 +172,27 @@ class MotionLoop:
     def _arm(self) -> None:
         """Arm the waker for the next deadline, early by the spin time (at most half a period)."""
         assert self._waker is not None
-        self._waker.arm_at(self._deadline - min(int(self.spin_us * 1e3), self._period // 2))
+        if self.spin_us is not None:
+            self._spin_ns = int(self.spin_us * 1e3)
+        self._armed_ns = self._deadline - min(self._spin_ns, self._period // 2)
+        self._waker.arm_at(self._armed_ns)
+
+    def _learn_spin(self) -> None:
+        """Auto spin: wake early by this machine's p99 wake-up latency with a margin, so a host that wakes
+        promptly spends little CPU and one that wakes late (a VM) still starts its ticks on time."""
+        if self.spin_us is None and self._stats.wake.count >= AUTO_SPIN_SAMPLES:
+            p99 = self._stats.wake.summary().p99_ns
+            self._spin_ns = int(min(max(p99 * AUTO_SPIN_MARGIN + AUTO_SPIN_FLOOR_NS, AUTO_SPIN_FLOOR_NS),
+                                    self._period // 2))
 
     def _on_wake(self) -> None:
         if self._done is None or self._done.done():
             return  # stopped between arming and this wake-up
-        if time.monotonic_ns() < self._deadline:
+        now = time.monotonic_ns()
+        if self._armed_ns:
+            self._stats.wake.push(now - self._armed_ns)
+            self._armed_ns = 0  # the polls that follow are not wake-ups
+        if now < self._deadline:
             # Woken early on purpose: poll from the event loop's ready queue until the deadline. Each pass lets
             # the loop serve sockets in between, so clients are not held up, at the cost of CPU time.
             assert self._loop is not None
@@ -212,6 +237,8 @@ class MotionLoop:
         self._apply_requested_rate()
         self._index += 1
         self._deadline = deadline + self._period
+        if self._index % AUTO_SPIN_EVERY == 0:
+            self._learn_spin()
         self._arm()
         if self._gc_in_slack:
             self._collect_in_slack()

@@ -48,7 +48,7 @@ class Service:
         self.started = time.monotonic()
         self.machine = Machine(settings)
         self.loop = MotionLoop(settings.loop.rate_hz, self._tick, gc_in_slack=settings.loop.gc_in_slack,
-                               spin_us=settings.loop.spin_us)
+                               spin_us=_spin(settings))
         self.topics = self._topics()
         self.hub = Hub(self.topics)
         self.routes = self._routes()
@@ -159,7 +159,7 @@ class Service:
             await self._rebuild(new)
         if new.loop.rate_hz != self.settings.loop.rate_hz:
             self.loop.request_rate(new.loop.rate_hz)
-        self.loop.spin_us = new.loop.spin_us
+        self.loop.spin_us = _spin(new)
         logging.getLogger("tether").setLevel(new.logging.level)
         self.server.max_frame_bytes = new.server.max_frame_bytes
         self.server.max_connections = new.server.max_connections
@@ -333,6 +333,11 @@ class Service:
 
     async def _schema(self, params: BaseModel, conn: Connection) -> m.SchemaResult:
         return m.schema_of({name: route.spec for name, route in self.routes.items()})
+
+
+def _spin(settings: Settings) -> float | None:
+    spin = settings.loop.spin_us
+    return None if spin == "auto" else spin
 
 
 def _client_events(state: State) -> list[Event]:

@@ -33,10 +33,10 @@ class LoopSection(Model):
     rate_hz: float = Field(250.0, ge=50.0, le=1000.0, description="motion loop rate")
     uvloop: bool = Field(True, description="run the event loop on uvloop", json_schema_extra=RESTART)
     gc_in_slack: bool = Field(True, description="collect garbage between ticks, never inside one")
-    spin_us: float = Field(400.0, ge=0.0, le=5000.0, json_schema_extra=LIVE,
-                           description="wake this long before each deadline (at most half a period) and poll the "
-                           "event loop until it: a VM or a kernel without PREEMPT_RT wakes 100-300 us late; "
-                           "costs CPU, keeps serving clients")
+    spin_us: Annotated[float, Field(ge=0.0, le=5000.0)] | Literal["auto"] = Field(
+        "auto", json_schema_extra=LIVE,
+        description="wake this long before each deadline (at most half a period) and poll the event loop until "
+        "it; 'auto' learns it from how late this machine wakes. Costs CPU, keeps serving clients")
 
 
 class ServerSection(Model):

@@ -48,6 +48,11 @@ class Ring:
         if value_ns > self.max_ns:
             self.max_ns = value_ns
 
+    @property
+    def count(self) -> int:
+        """Samples in the window."""
+        return self._len
+
     def summary(self) -> Summary:
         if self._len == 0:
             return Summary(0, 0, 0)
@@ -66,6 +71,7 @@ class TickStats:
     def __init__(self, capacity: int = WINDOW) -> None:
         self.lateness = Ring(capacity)
         self.work = Ring(capacity)
+        self.wake = Ring(capacity)  # how long after it was armed the timer's callback ran
         self.ticks = 0
         self.late_ticks = 0
         self.skipped_ticks = 0
@@ -82,6 +88,7 @@ class TickStats:
     def reset(self) -> None:
         self.lateness.reset()
         self.work.reset()
+        self.wake.reset()
         self.ticks = 0
         self.late_ticks = 0
         self.skipped_ticks = 0

@@ -147,7 +147,8 @@ def _loop_table(loop: LoopStats) -> Table:
     table.add_row("work", *(_us(v, loop.period_us) for v in (loop.work_p50_us, loop.work_p99_us, loop.work_max_us)))
     table.caption = (
         f"{loop.ticks:,} ticks, {loop.late_ticks:,} late, {loop.skipped_ticks:,} skipped; "
-        f"gc {loop.gc_collections:,} between ticks, {loop.gc_in_tick:,} inside"
+        f"gc {loop.gc_collections:,} between ticks, {loop.gc_in_tick:,} inside; "
+        f"wakes {loop.spin_us:,.0f} µs early (timer p99 {loop.wake_p99_us:,.0f} µs late)"
     )
     return table
 

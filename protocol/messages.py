@@ -89,6 +89,8 @@ class LoopStats(Result):
     gc_collections: int = Field(description="collections run between ticks")
     gc_in_tick: int = Field(description="collections that happened inside a tick (should stay 0)")
     event_loop: str
+    wake_p99_us: float = Field(0.0, description="p99 of how late the timer wakes the loop after it was armed")
+    spin_us: float = Field(0.0, description="how early before each deadline the loop wakes and polls")
 
 
 class JobStatus(Result):

@@ -477,3 +477,22 @@ def test_fallback_without_timerfd_keeps_the_grid_and_never_ticks_early(
         assert_on_grid(infos, period_ns(500.0))  # includes started_ns >= deadline_ns
     warnings = [r for r in caplog.records if r.name == "tether.daemon.timer"]
     assert len(warnings) == 1 and "no timerfd here" in warnings[0].getMessage()
+
+
+# ----- spin before the deadline ----------------------------------------------------------------------------------
+
+
+def test_a_fixed_spin_is_capped_at_half_a_period(run: Runner[Any]) -> None:
+    loop, infos = run_ticks(run, 500.0, 50, spin_us=5000.0)
+    assert loop.stats().spin_us == 1000.0  # half of the 2 ms period
+    assert all(info.started_ns >= info.deadline_ns for info in infos)  # early wake-ups never start a tick early
+
+
+def test_auto_spin_learns_from_the_wake_up_latency(run: Runner[Any]) -> None:
+    loop, infos = run_ticks(run, 1000.0, 1200, spin_us=None)
+    stats = loop.stats()
+    assert stats.wake_p99_us > 0
+    # Re-learnt from the measured latency: above the floor, at most half a period, and covering the p99 wake-up.
+    assert 50.0 <= stats.spin_us <= 500.0
+    assert stats.spin_us >= min(stats.wake_p99_us, 500.0)
+    assert all(info.started_ns >= info.deadline_ns for info in infos)
