@@ -182,8 +182,7 @@ class MotionLoop:
         promptly spends little CPU and one that wakes late (a VM) still starts its ticks on time."""
         if self.spin_us is None and self._stats.wake.count >= AUTO_SPIN_SAMPLES:
             p99 = self._stats.wake.summary().p99_ns
-            self._spin_ns = int(min(max(p99 * AUTO_SPIN_MARGIN + AUTO_SPIN_FLOOR_NS, AUTO_SPIN_FLOOR_NS),
-                                    self._period // 2))
+            self._spin_ns = int(min(p99 * AUTO_SPIN_MARGIN + AUTO_SPIN_FLOOR_NS, self._period // 2))
 
     def _on_wake(self) -> None:
         if self._done is None or self._done.done():

@@ -176,11 +176,15 @@ class Machine:
             log.error("fault: %s", reason)
         self.state.fire(Event.FAULT, reason=reason)
 
-    def _clear(self) -> State:
+    def check_clear(self) -> None:
+        """Raises IllegalTransition or NotAtRest when ``clear`` cannot be accepted now."""
         if not self.state.can(Event.CLEAR):
             raise IllegalTransition(self.state.state, Event.CLEAR)
         if not self.limiter.at_rest:
             raise NotAtRest("the axes are still braking; clear once they are at rest")
+
+    def _clear(self) -> State:
+        self.check_clear()
         if self.planner.job is not None:
             # The job stays loaded with its progress (no job state is lost): the planner rejoins it from where
             # the axes stopped.
@@ -220,8 +224,9 @@ class Machine:
     def feedback_sample(self) -> dict[str, object]:
         fb = self.feedback
         return {"t": time.monotonic(), "tick": self.tick_index, "axes": list(self.axes.names),
-                "position": _nan_to_none(fb.position), "velocity": _nan_to_none(fb.velocity)}
+                "position": nan_to_none(fb.position), "velocity": nan_to_none(fb.velocity)}
 
 
-def _nan_to_none(values: FloatArray) -> list[float | None]:
+def nan_to_none(values: FloatArray) -> list[float | None]:
+    """JSON has no NaN: an axis with no feedback yet reads as null."""
     return [float(v) if np.isfinite(v) else None for v in values]

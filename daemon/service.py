@@ -21,7 +21,7 @@ from pydantic import BaseModel
 from watchfiles import awatch
 
 from tether.daemon.loop import MotionLoop, TickInfo
-from tether.daemon.machine import Machine, NotAtRest
+from tether.daemon.machine import Machine, NotAtRest, nan_to_none
 from tether.daemon.pubsub import Hub, Subscription, Topics
 from tether.daemon.server import Connection, Route, Server
 from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, simulated, with_value
@@ -206,14 +206,14 @@ class Service:
                                      elapsed_s=reached, duration_s=duration,
                                      speed_factor=machine.planner.speed_factor, rate=rate)
         axes = machine.axes
-        fb = machine.feedback.position
+        fb = nan_to_none(machine.feedback.position)
         return m.StatusResult(
             machine=self.settings.machine.name, state=machine.state.state, reason=machine.state.reason,
             allowed=_client_events(machine.state.state), job=job_status,
             loop=self.loop.stats(),
             axes=[m.AxisStatus(name=name, unit=axes.units[i], setpoint=float(machine.limiter.position[i]),
                                velocity=float(machine.limiter.velocity[i]),
-                               feedback=float(fb[i]) if fb[i] == fb[i] else None)
+                               feedback=fb[i])
                   for i, name in enumerate(axes.names)],
             transports=[m.TransportStatus(name=s.transport.name, kind=s.transport.kind,
                                           state=s.transport.state.value, reason=s.transport.reason)
@@ -255,19 +255,17 @@ class Service:
         return m.TransitionResult(state=state, previous=previous)
 
     async def _clear(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
-        machine = self.machine
-        if not machine.state.can(Event.CLEAR):
-            raise _illegal(IllegalTransition(machine.state.state, Event.CLEAR))
-        if not machine.limiter.at_rest:
-            raise RpcError(ErrorCode.BUSY, "the axes are still braking; clear once they are at rest")
         try:
-            await machine.recover_transports()
-        except Exception as exc:
-            raise RpcError(ErrorCode.FAULT, f"transports did not come back: {exc}") from None
-        try:
-            return self._transition(Event.CLEAR)
+            self.machine.check_clear()  # before the transports come back: never re-arm drives while braking
+        except IllegalTransition as exc:
+            raise _illegal(exc) from None
         except NotAtRest as exc:
             raise RpcError(ErrorCode.BUSY, str(exc)) from None
+        try:
+            await self.machine.recover_transports()
+        except Exception as exc:
+            raise RpcError(ErrorCode.FAULT, f"transports did not come back: {exc}") from None
+        return self._transition(Event.CLEAR)
 
     async def _load(self, params: BaseModel, conn: Connection) -> m.JobInfo:
         assert isinstance(params, m.LoadParams)

@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import itertools
 import os
+from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable
 from types import TracebackType
@@ -84,7 +85,22 @@ def _rpc_error(error: Any) -> Exception:
     return ProtocolError(f"malformed error reply: {error!r:.200}")
 
 
-class Subscription:
+class _ClosedOnExit(ABC):
+    """``async with`` closes it."""
+
+    @abstractmethod
+    async def close(self) -> None: ...
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.close()
+
+
+class Subscription(_ClosedOnExit):
     """An async iterator of the notifications of one subscription.
 
     The queue is bounded so a slow consumer cannot grow memory or stall the connection: when it is full the
@@ -138,16 +154,8 @@ class Subscription:
         self._finish(None)
         await self._client._unsubscribe(self.id)
 
-    async def __aenter__(self) -> Self:
-        return self
 
-    async def __aexit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        await self.close()
-
-
-class Client:
+class Client(_ClosedOnExit):
     """A connection to tetherd. Use ``await Client.connect(path)``, preferably as an async context manager."""
 
     def __init__(
@@ -228,14 +236,6 @@ class Client:
         self._writer.close()
         with contextlib.suppress(OSError):
             await self._writer.wait_closed()
-
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        await self.close()
 
     async def _request(
         self,
