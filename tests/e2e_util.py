@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -64,6 +65,16 @@ class Daemon:
             return self.stderr_path.read_text(encoding="utf-8", errors="replace")
         except FileNotFoundError:
             return ""
+
+    def wait_for_log(self, pattern: str, timeout: float = 5.0) -> bool:
+        """Whether the daemon logs ``pattern`` (a regex) within ``timeout``: its log lines reach stderr from a
+        thread of their own, a moment after the event that they describe."""
+        deadline = time.monotonic() + timeout
+        while not re.search(pattern, self.stderr()):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
 
     def stderr_tail(self, lines: int = 200) -> str:
         return "\n".join(self.stderr().splitlines()[-lines:])

@@ -10,7 +10,6 @@ import asyncio
 import itertools
 import json
 import os
-import re
 import signal
 import socket
 import tempfile
@@ -806,7 +805,7 @@ def test_sighup_reloads_the_settings(tetherd: StartDaemon) -> None:
             st = await until(lambda: status(client), lambda s: s["settings"]["loaded_at"] > loaded_at, timeout=5,
                              what="SIGHUP to reload the settings")
             assert st["settings"]["last_error"] is None
-        assert re.search(r"settings reloaded \(SIGHUP\)", daemon.stderr()), daemon.stderr_tail()
+        assert daemon.wait_for_log(r"settings reloaded \(SIGHUP\)"), daemon.stderr_tail()
 
     run(body())
 
@@ -871,7 +870,7 @@ def test_stale_socket_file_is_replaced(tetherd: StartDaemon) -> None:
             assert (await status(client))["state"] == "idle"
 
     run(body())
-    assert "stale socket" in daemon.stderr()
+    assert daemon.wait_for_log("stale socket"), daemon.stderr_tail()
 
 
 def test_second_daemon_on_the_same_socket_is_refused(tetherd: StartDaemon) -> None:
