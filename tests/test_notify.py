@@ -46,7 +46,7 @@ def test_notifier_reaches_a_path_or_an_abstract_socket(tmp_path: Path, abstract:
         notifier.ready("printer9: idle")
         notifier.reloading()
         notifier.stopping()
-        fake.wait_for("STOPPING")
+        fake.wait_for("STOPPING", since=0)  # all three may have arrived already
         got = [m.fields for m in fake.messages]
     finally:
         notifier.close()
