@@ -4,12 +4,15 @@
 
 Ray casting: the example room (9 objects, two of them meshes) hit by a whole fan of beams in one vectorized call,
 against the same beams cast one at a time (as a per-beam trace would). Ticks: a whole machine tick (planner,
-limits, sim transport) on the lidar and drone examples, against the sweep tick on the 9-cable printer.
+limits, sim transport) on the lidar and drone examples and on the printer printing the Benchy from G-code, against
+the sweep tick on the 9-cable printer. The planner reads ahead and plans its next window after each tick, as in
+the daemon; the tick's own time is what is measured.
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -19,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import percentiles
+from tests.e2e_util import HOME_HIGH, HOME_LOW, sweep_program
+from tests.machine_util import printer9, printer9_sweep
 from tether.daemon.loop import TickInfo
 from tether.daemon.machine import Machine
 from tether.daemon.settings import Settings, load_settings, parse_settings
@@ -29,6 +34,7 @@ from tether.planners.scene import Scene, directions_in_plane
 from tether.planners.scene_settings import build_scene
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+BENCHY = EXAMPLES.parent.parent / "shared" / "fixtures" / "gcode" / "benchy_prusaslicer.gcode"
 
 
 def _example(name: str, **options: object) -> Settings:
@@ -71,11 +77,13 @@ def bench_cast() -> None:
               f"{single / fan:8.1f}x")
 
 
-def _ticks(settings: Settings, program: str, ticks: int) -> np.ndarray:
+def _ticks(settings: Settings, program: str | Path, ticks: int) -> np.ndarray:
     async def run() -> np.ndarray:
         machine = Machine(settings)
         await machine.open()
-        await machine.load(JobSource(name="bench", text=program))
+        job = JobSource(name="bench", path=str(program)) if isinstance(program, Path) else \
+            JobSource(name="bench", text=program)
+        await machine.load(job)
         machine.fire(Event.START)
         period = 1.0 / settings.loop.rate_hz
         times = np.zeros(ticks)
@@ -84,6 +92,7 @@ def _ticks(settings: Settings, program: str, ticks: int) -> np.ndarray:
             start = time.perf_counter_ns()
             machine.tick(info)
             times[i] = time.perf_counter_ns() - start
+            await asyncio.sleep(0)  # the slack: what the tick scheduled (reading and planning ahead) runs here
         assert machine.state.state.value in ("running", "idle"), machine.state.reason
         return times
 
@@ -91,23 +100,25 @@ def _ticks(settings: Settings, program: str, ticks: int) -> np.ndarray:
 
 
 def bench_ticks() -> None:
-    printer = load_settings(EXAMPLES / "printer9.toml")
-    sweep = (EXAMPLES / "printer9-sweep.toml").read_text()
+    swing = [{"cable1": HOME_LOW + 200.0, "cable7": HOME_HIGH - 100.0}, {"cable1": HOME_LOW, "cable7": HOME_HIGH}]
     cases = [
-        ("printer9 sweep", printer, sweep),
+        ("printer9 sweep", printer9_sweep(), sweep_program(swing, repeat=1000)),
         ("lidar 3°/beam", _example("lidar.toml"), "revolutions = 100"),
         ("lidar 0.1°/beam", _example("lidar.toml", beam_step_deg=0.1), "revolutions = 100"),
         ("drone flight", _example("drone.toml"), "cruise_s = 600"),
+        ("printer9 G-code", printer9(), BENCHY),
     ]
-    print("\ntick            p50      p99   vs sweep p50   (whole machine tick: planner, limits, sim transport)")
+    print("\ntick            p50      p99       max   vs sweep p50   (whole machine tick: planner, limits, sim "
+          "transport)")
     base = None
     for name, settings, program in cases:
-        p50, p99, _ = percentiles(_ticks(settings, program, 4000))
+        p50, p99, worst = percentiles(_ticks(settings, program, 20000 if isinstance(program, Path) else 4000))
         base = base or p50
-        print(f"{name:15s} {p50:5.1f}us {p99:6.1f}us {p50 / base:8.2f}x")
+        print(f"{name:15s} {p50:5.1f}us {p99:6.1f}us {worst:7.1f}us {p50 / base:8.2f}x")
 
 
 def main() -> None:
+    logging.disable(logging.WARNING)  # the Benchy's unsupported M-codes, once each per load
     bench_cast()
     bench_ticks()
 

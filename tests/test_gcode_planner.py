@@ -51,6 +51,43 @@ def test_a_job_runs_to_its_end_on_the_path_within_the_limits() -> None:
     assert written[9] == pytest.approx(8.0)
 
 
+def test_windows_are_planned_between_ticks_and_the_path_is_kept(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A window of 16 segments on a job of about 60: each next window is planned in the slack after a tick, not
+    inside it (a re-plan costs about 1 ms of a 4 ms tick), and the path and the limits are the same."""
+    from tether.planners.gcode import runner
+
+    driver = new_driver(lookahead_segments=16)
+    rec = Recorder(driver)
+    in_tick = [False]
+    plans = {"tick": 0, "slack": 0}
+    segments = [0]
+    real_plan, real_step = runner.plan, rec.planner.step
+
+    def counted_plan(*args: object, **kwargs: object) -> object:
+        plans["tick" if in_tick[0] else "slack"] += 1
+        return real_plan(*args, **kwargs)  # type: ignore[arg-type]
+
+    def step(*args: object) -> object:
+        in_tick[0] = True
+        segments[0] = max(segments[0], rec.planner._store.count)
+        try:
+            return real_step(*args)  # type: ignore[arg-type]
+        finally:
+            in_tick[0] = False
+
+    monkeypatch.setattr(runner, "plan", counted_plan)
+    rec.planner.step = step  # type: ignore[method-assign]
+    run_job(driver)
+    assert driver.machine.state.state is State.IDLE and driver.machine.state.reason is None
+    assert segments[0] > 3 * 16  # the job spans several windows
+    assert plans["tick"] == 1  # the first window, when the job starts
+    assert plans["slack"] >= 3
+    assert distance_to_path(effector_points(rec), square_path()).max() < 0.05
+    requested = np.array(rec.requested)
+    v = np.diff(requested[:, :9], axis=0) / driver.period_s
+    assert np.abs(v).max() <= 400.0 * (1 + 1e-9)
+
+
 def test_speed_factor_takes_effect_at_the_next_tick_and_is_capped() -> None:
     driver = new_driver()
     rec = Recorder(driver)

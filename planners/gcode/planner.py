@@ -263,7 +263,11 @@ class GcodePlanner(Planner):
             self._store.complete = True
 
     def pump(self, budget_s: float) -> None:
-        self._read(time.perf_counter() + budget_s)
+        """After a tick, in its slack: plan the next window when it is due, then read ahead."""
+        start = time.perf_counter()
+        if self._job is not None:
+            self._runner.plan_ahead()
+        self._read(start + budget_s)
 
     def _close(self) -> None:
         if self._stream is not None:

@@ -6,7 +6,9 @@ cursor with ``motion.plan`` and follows that profile tick by tick. Whenever what
 pause, stop, reverse, resume) it plans again from the cursor's present state, so the change starts at the next
 tick; ``plan`` decelerates at the full acceleration when the new caps are below the present speed, so every ramp
 keeps the limits. It also plans again once the cursor reaches the part of the window whose profile depends on
-the window's end, so the path is never planned past what is known.
+the window's end, so the path is never planned past what is known. That re-plan (about 1 ms for a window of 1024
+segments) is normally done ahead, between ticks (``plan_ahead``), so the tick itself plans only when what is asked
+changes.
 """
 
 from __future__ import annotations
@@ -145,6 +147,19 @@ class Runner:
             final, at_end = keep, True
         self._plan = _Window(seg, profile, indices, len(seg) if at_end else final)
         self._mode = (direction, stop, self.speed_factor)
+
+    def plan_ahead(self) -> bool:
+        """Between ticks: plan again from the cursor once it is halfway through the window's final part and more of
+        the path is known than the window holds, so that the tick seldom has to. True when it planned."""
+        p, mode = self._plan, self._mode
+        if p is None or mode is None or p.final >= len(p.seg) or 2 * p.position < p.final:
+            return False
+        direction, stop, _ = mode
+        beyond = (self.store.count > p.indices[-1] + 1) if direction > 0 else p.indices[-1] > 0
+        if not beyond:
+            return False
+        self._replan(direction, stop)
+        return True
 
     # ----- following -------------------------------------------------------------------------------------------
 
