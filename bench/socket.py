@@ -108,8 +108,11 @@ async def subscribers(path: str, count: int, rate_hz: float, seconds: float) -> 
 async def main(requests: int, seconds: float) -> None:
     folder = tempfile.mkdtemp(prefix="tb", dir="/tmp")
     settings = Path(folder) / "printer.toml"
-    settings.write_text((ROOT / "examples/printer9.toml").read_text().replace("rate_hz = 250", "rate_hz = 500")
-                        + f'\n[server]\nprogram_dirs = ["{ROOT / "examples"}"]\n')  # where the program below is
+    # load reads programs from the settings file's folder by default: the vase below is written there.
+    # 500 Hz needs the boards' UARTs at 230400 baud (at printer9's 115200 the relay's wire carries 274 Hz).
+    text = (ROOT / "examples/printer9.toml").read_text().replace("rate_hz = 250", "rate_hz = 500")
+    settings.write_text(text.replace("board_baud = [115200, 115200, 115200, 115200, 115200]",
+                                     "board_baud = [230400, 230400, 230400, 230400, 230400]"))
     tether_path, echo_path = f"{folder}/t.sock", f"{folder}/e.sock"
     daemon = subprocess.Popen([sys.executable, "-m", "tether.daemon.main", "--sim", "--config", str(settings),
                                "--socket", tether_path], stderr=subprocess.DEVNULL,
