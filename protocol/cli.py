@@ -26,7 +26,7 @@ from rich.progress import BarColumn, Progress, TextColumn
 from rich.table import Table
 from rich.text import Text
 
-from tether.protocol.client import Client, ConnectError, ConnectionLost, ProtocolError, default_socket_path, parse
+from tether.protocol.client import Client, ConnectError, ConnectionLost, ProtocolError, client_socket_path, parse
 from tether.protocol.errors import RpcError
 from tether.protocol.messages import (
     METHODS,
@@ -415,8 +415,8 @@ def _add_global_options(parser: argparse.ArgumentParser, *, top: bool) -> None:
         "--socket",
         metavar="PATH",
         default=default(None),
-        help="tetherd's socket (default: $TETHER_SOCKET, else /run/tether/tether.sock for root, "
-        "else $XDG_RUNTIME_DIR/tether.sock)",
+        help="tetherd's socket (default: $TETHER_SOCKET, else $XDG_RUNTIME_DIR/tether.sock when it exists and "
+        "you are not root, else /run/tether/tether.sock)",
     )
     parser.add_argument(
         "--json",
@@ -542,7 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 async def _connected(args: argparse.Namespace, out: Console) -> int:
     run: Runner = args.run
-    async with await Client.connect(args.socket or default_socket_path()) as client:
+    async with await Client.connect(args.socket or client_socket_path()) as client:
         return await run(client, args, out)
 
 

@@ -41,6 +41,15 @@ def default_socket_path() -> str:
     return SYSTEM_SOCKET
 
 
+def client_socket_path() -> str:
+    """The socket a client connects to when none is given: as ``default_socket_path``, except that a user whose
+    own daemon is not running (no socket in their runtime folder) reaches the system service."""
+    path = default_socket_path()
+    if os.environ.get("TETHER_SOCKET") or os.path.exists(path):
+        return path
+    return SYSTEM_SOCKET
+
+
 class ConnectError(Exception):
     """The daemon's socket could not be reached."""
 

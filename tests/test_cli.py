@@ -6,13 +6,14 @@ import json
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import pytest
 
 from tests.stub_server import StubServer, socket_path, status_sample, stub_in_thread
 from tether.protocol.cli import json_or_string, main
-from tether.protocol.client import default_socket_path
+from tether.protocol.client import client_socket_path, default_socket_path
 from tether.protocol.messages import METHODS, Notification, StatusResult
 
 
@@ -231,3 +232,17 @@ def test_default_socket_path(monkeypatch: pytest.MonkeyPatch, env: dict[str, str
         monkeypatch.setenv(key, value)
     monkeypatch.setattr(os, "geteuid", lambda: euid)
     assert default_socket_path() == expected
+
+
+@pytest.mark.parametrize(("own_daemon", "expected"), [(True, "own"), (False, "/run/tether/tether.sock")])
+def test_a_user_without_a_daemon_of_their_own_reaches_the_system_service(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, own_daemon: bool, expected: str) -> None:
+    monkeypatch.delenv("TETHER_SOCKET", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    own = tmp_path / "tether.sock"
+    if own_daemon:
+        own.touch()
+    assert client_socket_path() == (str(own) if expected == "own" else expected)
+    monkeypatch.setenv("TETHER_SOCKET", str(tmp_path / "named.sock"))  # a named socket is used even if absent
+    assert client_socket_path() == str(tmp_path / "named.sock")
