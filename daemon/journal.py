@@ -6,7 +6,8 @@ Each record is framed by a header line that carries the length and SHA-256 of th
 or corrupted file (a disk that lied about fsync, a copy cut short) is detected and reported, never half-used.
 
 The service writes a record at a bounded rate while a job is loaded and at once on every state change; it removes
-the file when the job ends (finished or stopped). At start-up, a record left behind is the interrupted job.
+the file when the job ends (finished or stopped). At start-up, a record left behind is the interrupted job. A
+program sent inline is kept in a file beside the record (``journal.program``), so an inline job resumes too.
 """
 
 from __future__ import annotations
@@ -84,27 +85,42 @@ class Journal:
         except JournalError as exc:
             raise JournalError(f"{self.path}: {exc}") from None
 
+    @property
+    def program_path(self) -> Path:
+        """Where an inline program (sent in the ``load`` request, not a file) is kept while its job is journaled,
+        so that a restart can load it again."""
+        return self.path.with_name(self.path.name + ".program")
+
     def write(self, record: dict[str, Any]) -> None:
         """Replace the record atomically (blocking: call it from a worker thread)."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".journal-", dir=self.path.parent)
+        self._replace(self.path, encode(record))
+        self.writes += 1
+
+    def keep_program(self, text: str) -> Path:
+        """Store an inline program beside the record, atomically (blocking), before a record names it."""
+        self._replace(self.program_path, text.encode("utf-8"))
+        return self.program_path
+
+    def clear(self) -> None:
+        for path in (self.path, self.program_path):
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+                self._sync_dir()
+
+    def _replace(self, path: Path, data: bytes) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".journal-", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
-                f.write(encode(record))
+                f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
-            os.replace(tmp, self.path)
+            os.replace(tmp, path)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
             raise
         self._sync_dir()
-        self.writes += 1
-
-    def clear(self) -> None:
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
-            self._sync_dir()
 
     def set_aside(self, why: str) -> Path:
         """Keep an untrusted file for inspection, out of the way of the next job."""

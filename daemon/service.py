@@ -66,6 +66,8 @@ class Service:
         self.interrupted: dict[str, Any] | None = None  # the journal record of a job a crash interrupted
         self._interrupted_job: object = None
         self.interrupted_error: str | None = None
+        # The job loaded from inline text, the text, and whether the journal holds it yet.
+        self._inline: tuple[object, str, bool] | None = None
         self._journal_due = asyncio.Event()
         self._journal_state: State | None = None
         self.notifier = Notifier()
@@ -177,8 +179,10 @@ class Service:
         if job is None:
             return None
         path = getattr(job, "path", None)
-        if path is None:  # an inline program cannot be read again after a restart
-            return None
+        if path is None:
+            if self._inline is None or self._inline[0] is not job:
+                return None
+            path = str(self.journal.program_path)  # _keep_journal stores the text there before this record
         return {"job": {"name": job.name, "path": path}, "state": self.machine.state.state.value,
                 "reason": self.machine.state.reason, "written_at": time.time(),
                 "planner": self.machine.planner.snapshot()}
@@ -194,6 +198,10 @@ class Service:
             record = self._journal_record()
             try:
                 if record is not None:
+                    inline = self._inline
+                    if inline is not None and inline[0] is self.machine.planner.job and not inline[2]:
+                        await asyncio.to_thread(self.journal.keep_program, inline[1])
+                        self._inline = (inline[0], inline[1], True)
                     await asyncio.to_thread(self.journal.write, record)
                     had_job = True
                 elif had_job and self.machine.planner.job is None:
@@ -421,6 +429,7 @@ class Service:
         except JobError as exc:
             data: dict[str, Any] = {**exc.data, **({"line": exc.line} if exc.line is not None else {})}
             raise RpcError(ErrorCode.JOB_ERROR, str(exc), data or None) from None
+        self._inline = (job, params.program, False) if params.program is not None else None
         log.info("loaded %s (%.1f s)", job.name, job.duration_s)
         return m.JobInfo(name=job.name, duration_s=job.duration_s, summary=job.summary())
 

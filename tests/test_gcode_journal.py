@@ -148,6 +148,45 @@ def test_kill_restart_resume_covers_the_path_once(tetherd: StartDaemon, tmp_path
         assert end - start <= repeated_mm, f"{end - start:.1f} mm driven twice (at most {repeated_mm:.1f})"
 
 
+def test_an_inline_program_is_kept_with_the_journal_and_resumes(tetherd: StartDaemon, tmp_path: Path) -> None:
+    """A program sent in the load request has no file to read again: the journal keeps its text beside the
+    record, the restarted daemon loads it from there, resumes it and removes both once the job has ended."""
+    program, path = spiral()
+    config = journaled_printer(tmp_path)
+    kept = tmp_path / "journal.program"
+    resumed: list[np.ndarray] = []
+
+    async def crash(daemon: Daemon) -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            await client.call("load", {"program": program, "name": "inline spiral"})
+            await client.call("start")
+            await until(lambda: status(client), lambda s: s["job"]["progress"] > 0.2, timeout=20,
+                        what="the job to get a fifth of the way")
+        daemon.proc.send_signal(signal.SIGKILL)
+        daemon.exit_expected = True
+        daemon.proc.wait(10)
+
+    async def resume(daemon: Daemon) -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            st = await status(client)
+            assert st["state"] == "ready" and st["interrupted"].startswith("inline spiral at line ")
+            await client.call("resume", {"from_journal": True})
+        await record_until_killed(daemon, None, resumed)
+
+    asyncio.run(crash(tetherd(config_text=config)))
+    assert kept.read_text() == program
+    asyncio.run(resume(tetherd(config_text=config)))
+    asyncio.run(journal_cleared(tmp_path / "journal"))
+    assert not kept.exists()
+    xyz = np.array([geometry().position_of(q, HOME) for q in resumed])
+    xyz = xyz[np.flatnonzero(np.linalg.norm(xyz - HOME, axis=1) > 1.0)[0]:]  # the winches restart at home
+    on_path = xyz[distance_to_path(xyz, path) < 0.05]
+    s = arc_length_along(on_path, path)
+    total = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+    assert s[0] > 0.15 * total  # it went on from where it was, not from the start
+    assert s[-1] == pytest.approx(total, abs=0.5)
+
+
 def test_a_changed_file_is_refused_with_a_clear_error(tetherd: StartDaemon, tmp_path: Path) -> None:
     program, _ = spiral()
     gcode = tmp_path / "spiral.gcode"
