@@ -384,9 +384,10 @@ def test_slow_subscriber_is_coalesced_and_loop_keeps_time(tetherd: StartDaemon) 
             expected = 250 * window_s
             assert ticks > 0.8 * expected, report
             # A loop held up by the slow client would skip or be late on most ticks; a busy shared machine costs a
-            # few percent at worst.
+            # few percent at worst, on top of the lateness the baseline window saw without the slow client.
+            base_late = delta(s0, s1, "late_ticks")
             assert skipped <= max(15, 0.02 * ticks), report
-            assert late <= max(40, 0.15 * ticks), report
+            assert late <= base_late + max(40, 0.15 * ticks), report
             assert s3["loop"]["lateness_p99_us"] < s3["loop"]["period_us"], report
             # Other clients stay served: status replies come promptly and the status stream keeps flowing.
             assert max(latencies) < 0.5, f"status took up to {max(latencies):.3f} s; {report}"
