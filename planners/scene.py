@@ -163,6 +163,10 @@ class Mesh:
         return out
 
 
+#: Barycentric slack at a triangle's edges (a fraction of the triangle: 1 nm on a 1 m face).
+EDGE_SLACK = 1e-9
+
+
 def moller_trumbore(origins: FloatArray, directions: FloatArray, triangles: FloatArray) -> FloatArray:
     """Nearest hit of each ray on any of the triangles (Möller and Trumbore's test, all pairs at once)."""
     v0, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
@@ -176,7 +180,10 @@ def moller_trumbore(origins: FloatArray, directions: FloatArray, triangles: Floa
         q = np.cross(s, e1[None, :, :])
         v = np.einsum("nk,nmk->nm", directions, q) * inv
         t = np.einsum("mk,nmk->nm", e2, q) * inv
-        ok = (np.abs(det) > 1e-12) & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0) & (t > EPS_MM)
+        # Edges count with a hair of slack: a ray through the edge two triangles share (a face's diagonal) has
+        # rounding put it just outside both, and would pass through a closed mesh.
+        ok = (np.abs(det) > 1e-12) & (u >= -EDGE_SLACK) & (v >= -EDGE_SLACK) & (u + v <= 1.0 + EDGE_SLACK) & \
+            (t > EPS_MM)
     return np.asarray(np.where(ok, t, np.inf).min(axis=1), dtype=np.float64)
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from tether.planners.meshes import MeshError, load_mesh
@@ -191,6 +191,8 @@ def test_the_example_cube_and_its_binary_and_obj_twins_are_the_same_cube(tmp_pat
 
 @settings(max_examples=80, deadline=None)
 @given(st.tuples(coords, coords, coords), unit)
+# Found by hypothesis: a ray through the middle of a face, on the diagonal its two triangles share.
+@example((0.690231457521286, 0.690231457521286, 0.0), (0.690231457521286, 0.690231457521286, 0.0))
 def test_a_mesh_cube_is_hit_where_the_box_is(origin: tuple[float, float, float],
                                             direction: tuple[float, float, float]) -> None:
     # The example cube, scaled to 1 m and moved: the same solid as a Box, so the same distances.
