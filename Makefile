@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
-	$(BIN)/python -m pip install --quiet -e '.[test,dev,bench,plot]'
+	$(BIN)/python -m pip install --quiet -e '.[test,dev,bench,plot,physics]'
 	touch $(STAMP)
 
 DEMO = $(BIN)/python examples/demo.py --socket $(SOCKET)

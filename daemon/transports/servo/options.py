@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, model_validator
 
+from tether.daemon.sim.physics_options import PhysicsOptions
 from tether.daemon.transports.servo.mapping import Channel
 
 
@@ -62,6 +63,9 @@ class _Serial(Model):
     poll_hz: float = Field(20.0, gt=0.0, le=1000.0, description="how often the controller is queried")
     release_on_close: bool = Field(True, description="cut the servos (no pulses / torque off) when the daemon "
                                    "closes the link; false leaves them holding")
+    physics: PhysicsOptions | None = Field(None, description="simulated (tetherd --sim) servos move a physics model "
+                                           "of the gait planner's robot instead of following their setpoints; "
+                                           "ignored by real devices")
 
 
 class _Hobby(_Serial):

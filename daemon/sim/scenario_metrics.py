@@ -1,0 +1,108 @@
+"""What a physics scenario achieved, from the recorded state alone (pure numpy, no MuJoCo): distance and heading,
+body height and tilt over time, foot slip, servo torque against the limit, and whether the robot fell.
+
+Conventions: world frame x forward at the start, z up; mm, rad, s, N m. Heading is the body's yaw; tilt the angle
+between the body's z axis and the vertical. A foot slips when it moves horizontally while touching the floor.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tether.daemon.sim.spider_world import Frame
+from tether.planners.base import FloatArray
+
+#: The robot has fallen once its body tilts beyond this (rad), or once the body box touches the floor.
+FALL_TILT_RAD = 0.6
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Frames stacked: N samples, L legs, A axes."""
+
+    t_s: FloatArray  # (N,)
+    body_mm: FloatArray  # (N, 3)
+    body_rot: FloatArray  # (N, 3, 3)
+    feet_mm: FloatArray  # (N, L, 3)
+    foot_contact: np.ndarray  # (N, L)
+    body_contact: np.ndarray  # (N,)
+    joint_rad_s: FloatArray  # (N, A)
+    torque_N_m: FloatArray  # (N, A)
+
+    @classmethod
+    def of(cls, frames: Sequence[Frame]) -> Recording:
+        if not frames:
+            raise ValueError("no frames recorded")
+        return cls(t_s=np.array([f.t_s for f in frames]), body_mm=np.array([f.body_mm for f in frames]),
+                   body_rot=np.array([f.body_rot for f in frames]), feet_mm=np.array([f.feet_mm for f in frames]),
+                   foot_contact=np.array([f.foot_contact for f in frames]),
+                   body_contact=np.array([f.body_contact for f in frames]),
+                   joint_rad_s=np.array([f.joint_rad_s for f in frames]),
+                   torque_N_m=np.array([f.torque_N_m for f in frames]))
+
+    def heading_rad(self) -> FloatArray:
+        """Body yaw over time, unwrapped."""
+        return np.unwrap(np.arctan2(self.body_rot[:, 1, 0], self.body_rot[:, 0, 0]))
+
+    def tilt_rad(self) -> FloatArray:
+        return np.asarray(np.arccos(np.clip(self.body_rot[:, 2, 2], -1.0, 1.0)))
+
+    def height_mm(self) -> FloatArray:
+        return np.asarray(self.body_mm[:, 2])
+
+
+@dataclass(frozen=True)
+class Metrics:
+    duration_s: float
+    forward_mm: float  # travel along the starting heading
+    lateral_mm: float  # travel to the left of it
+    course_error_rad: float  # direction of travel against the starting heading
+    heading_change_rad: float  # yaw turned, anticlockwise positive
+    height_min_mm: float
+    height_mean_mm: float
+    height_max_mm: float
+    tilt_max_rad: float
+    slip_mm: FloatArray  # (L,) horizontal motion of each foot while it touched the floor
+    peak_torque_N_m: FloatArray  # (A,) largest |torque|
+    rms_torque_N_m: FloatArray  # (A,)
+    saturated_share: FloatArray  # (A,) share of the time at the torque limit
+    peak_power_W: FloatArray  # (A,) largest |torque x joint speed|
+    fell: bool
+    fell_at_s: float | None
+    limit_N_m: float
+
+    @property
+    def distance_mm(self) -> float:
+        return math.hypot(self.forward_mm, self.lateral_mm)
+
+
+def evaluate(rec: Recording, limit_N_m: float, *, start_s: float = 0.0) -> Metrics:
+    """The scenario's metrics over the samples from ``start_s`` on (travel and heading from there; falls and
+    torques over the whole recording: a robot that fell while standing up has fallen)."""
+    k0 = int(np.searchsorted(rec.t_s, start_s))
+    heading = rec.heading_rad()
+    travel = rec.body_mm[-1, :2] - rec.body_mm[k0, :2]
+    h0 = float(heading[k0])
+    forward = float(travel[0] * math.cos(h0) + travel[1] * math.sin(h0))
+    lateral = float(-travel[0] * math.sin(h0) + travel[1] * math.cos(h0))
+    tilt = rec.tilt_rad()
+    fallen = (tilt > FALL_TILT_RAD) | rec.body_contact
+    first = int(np.argmax(fallen)) if fallen.any() else None
+    down = rec.foot_contact[1:] & rec.foot_contact[:-1]  # (N-1, L): on the floor at both ends of the interval
+    moved = np.linalg.norm(np.diff(rec.feet_mm[:, :, :2], axis=0), axis=-1)
+    torque = np.abs(rec.torque_N_m)
+    return Metrics(
+        duration_s=float(rec.t_s[-1] - rec.t_s[k0]), forward_mm=forward, lateral_mm=lateral,
+        course_error_rad=math.atan2(lateral, forward) if math.hypot(forward, lateral) > 1.0 else 0.0,
+        heading_change_rad=float(heading[-1] - h0),
+        height_min_mm=float(rec.height_mm()[k0:].min()), height_mean_mm=float(rec.height_mm()[k0:].mean()),
+        height_max_mm=float(rec.height_mm()[k0:].max()), tilt_max_rad=float(tilt.max()),
+        slip_mm=(moved * down).sum(axis=0),
+        peak_torque_N_m=torque.max(axis=0), rms_torque_N_m=np.sqrt((rec.torque_N_m ** 2).mean(axis=0)),
+        saturated_share=(torque >= limit_N_m * (1.0 - 1e-6)).mean(axis=0),
+        peak_power_W=np.abs(rec.torque_N_m * rec.joint_rad_s).max(axis=0),
+        fell=first is not None, fell_at_s=None if first is None else float(rec.t_s[first]), limit_N_m=limit_N_m)
