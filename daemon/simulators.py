@@ -60,7 +60,8 @@ class SimulatorHost:
         if current is not None and current.key == key:
             prepared.running[name] = current
             return
-        simulator = cls.simulator(name, cls.Options.model_validate(section.options), axes) if axes else None
+        simulator = (cls.simulator(name, cls.Options.model_validate(section.options), axes, settings)
+                     if axes else None)
         if simulator is None:
             return
         options = await simulator.start()

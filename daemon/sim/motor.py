@@ -4,10 +4,21 @@ limit. Vectorized over all axes of a transport. Pure math, no I/O."""
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 
 from tether.planners.base import FloatArray
+
+
+class ServoModel(Protocol):
+    """What a protocol simulator moves: a position and velocity per channel (device units) that head for the
+    setpoints. ``FirstOrderMotors`` follows them; ``physics_servos.PhysicsServos`` is a physics model's joints."""
+
+    position: FloatArray
+    velocity: FloatArray
+
+    def advance(self, setpoint: FloatArray, dt_s: float) -> None: ...
 
 
 class FirstOrderMotors:

@@ -44,6 +44,12 @@ class Recording:
                    joint_rad_s=np.array([f.joint_rad_s for f in frames]),
                    torque_N_m=np.array([f.torque_N_m for f in frames]))
 
+    def since(self, t_s: float) -> Recording:
+        """The samples from ``t_s`` on."""
+        k = int(np.searchsorted(self.t_s, t_s))
+        return Recording(self.t_s[k:], self.body_mm[k:], self.body_rot[k:], self.feet_mm[k:],
+                         self.foot_contact[k:], self.body_contact[k:], self.joint_rad_s[k:], self.torque_N_m[k:])
+
     def heading_rad(self) -> FloatArray:
         """Body yaw over time, unwrapped."""
         return np.unwrap(np.arctan2(self.body_rot[:, 1, 0], self.body_rot[:, 0, 0]))
@@ -81,8 +87,8 @@ class Metrics:
 
 
 def evaluate(rec: Recording, limit_N_m: float, *, start_s: float = 0.0) -> Metrics:
-    """The scenario's metrics over the samples from ``start_s`` on (travel and heading from there; falls and
-    torques over the whole recording: a robot that fell while standing up has fallen)."""
+    """The scenario's metrics: travel, heading, height and falls over the samples from ``start_s`` on (the robot
+    may lie on its belly before it stands up), torques and slip over the whole recording."""
     k0 = int(np.searchsorted(rec.t_s, start_s))
     heading = rec.heading_rad()
     travel = rec.body_mm[-1, :2] - rec.body_mm[k0, :2]
@@ -90,7 +96,7 @@ def evaluate(rec: Recording, limit_N_m: float, *, start_s: float = 0.0) -> Metri
     forward = float(travel[0] * math.cos(h0) + travel[1] * math.sin(h0))
     lateral = float(-travel[0] * math.sin(h0) + travel[1] * math.cos(h0))
     tilt = rec.tilt_rad()
-    fallen = (tilt > FALL_TILT_RAD) | rec.body_contact
+    fallen = ((tilt > FALL_TILT_RAD) | rec.body_contact) & (rec.t_s >= rec.t_s[k0])
     first = int(np.argmax(fallen)) if fallen.any() else None
     down = rec.foot_contact[1:] & rec.foot_contact[:-1]  # (N-1, L): on the floor at both ends of the interval
     moved = np.linalg.norm(np.diff(rec.feet_mm[:, :, :2], axis=0), axis=-1)
@@ -100,7 +106,7 @@ def evaluate(rec: Recording, limit_N_m: float, *, start_s: float = 0.0) -> Metri
         course_error_rad=math.atan2(lateral, forward) if math.hypot(forward, lateral) > 1.0 else 0.0,
         heading_change_rad=float(heading[-1] - h0),
         height_min_mm=float(rec.height_mm()[k0:].min()), height_mean_mm=float(rec.height_mm()[k0:].mean()),
-        height_max_mm=float(rec.height_mm()[k0:].max()), tilt_max_rad=float(tilt.max()),
+        height_max_mm=float(rec.height_mm()[k0:].max()), tilt_max_rad=float(tilt[k0:].max()),
         slip_mm=(moved * down).sum(axis=0),
         peak_torque_N_m=torque.max(axis=0), rms_torque_N_m=np.sqrt((rec.torque_N_m ** 2).mean(axis=0)),
         saturated_share=(torque >= limit_N_m * (1.0 - 1e-6)).mean(axis=0),

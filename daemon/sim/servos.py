@@ -12,12 +12,13 @@ import math
 import struct
 import time
 from abc import abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from pydantic import BaseModel
 
-from tether.daemon.sim.motor import FirstOrderMotors
+from tether.daemon.sim.motor import FirstOrderMotors, ServoModel
+from tether.daemon.sim.physics_servos import PhysicsServos, RealTimePhysics
 from tether.daemon.sim.pty import PtyPort
 from tether.daemon.transports.base import AxisBinding, Simulator
 from tether.daemon.transports.servo import dynamixel, maestro, ssc32
@@ -27,6 +28,7 @@ from tether.daemon.transports.servo.options import (
     ServoSerialOptions,
     Ssc32Options,
 )
+from tether.daemon.transports.servo_serial import servo_map
 
 #: Servo model: rated speed (about 0.2 s per 60 degrees) and lag.
 SERVO_SPEED_RAD_S = 5.2
@@ -36,17 +38,27 @@ STEP_S = 0.005
 
 
 class ServoSimulator(Simulator):
-    """The common part: a pty, a periodic model step and the options that reach the pty."""
+    """The common part: a pty, a periodic model step and the options that reach the pty. With ``physics`` the
+    servos are that model's joints (``PhysicsServos``) instead of first-order servo models."""
 
     def __init__(self, options: Ssc32Options | MaestroOptions | DynamixelOptions, axes: Sequence[AxisBinding],
-                 link: str | None = None) -> None:
+                 link: str | None = None, physics: RealTimePhysics | None = None) -> None:
         self.options = options
         self.axes = tuple(axes)
+        self.physics = physics
         self.port = PtyPort(self._received, link)
         self._task: asyncio.Task[None] | None = None
         self.protocol_errors = 0  # commands the device could not parse (what a real one ignores)
 
+    def servo_model(self, slots: list[int], size: int, first_order: Callable[[], FirstOrderMotors]) -> ServoModel:
+        """The servos of channels ``slots`` (one per axis) among ``size``: physics joints or first-order models."""
+        if self.physics is None:
+            return first_order()
+        return PhysicsServos(self.physics, servo_map(self.options, self.axes), slots, size)
+
     async def start(self) -> BaseModel:
+        if self.physics is not None:
+            self.physics.start()
         self.port.open()
         self._task = asyncio.get_running_loop().create_task(self._run(), name=f"sim-{self.options.protocol}")
         return ServoSerialOptions(self.options.model_copy(update={"port": self.port.path}))
@@ -57,6 +69,8 @@ class ServoSimulator(Simulator):
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
         self.port.close()
+        if self.physics is not None:
+            self.physics.stop()
 
     async def _run(self) -> None:
         last = time.monotonic()
@@ -83,13 +97,15 @@ class _PulseController(ServoSimulator):
     CHANNELS: int
 
     def __init__(self, options: Ssc32Options | MaestroOptions, axes: Sequence[AxisBinding],
-                 link: str | None = None) -> None:
-        super().__init__(options, axes, link)
+                 link: str | None = None, physics: RealTimePhysics | None = None) -> None:
+        super().__init__(options, axes, link, physics)
         self.output_us = np.zeros(self.CHANNELS)  # the pulse each channel sends now
         speed = SERVO_SPEED_RAD_S * np.full(self.CHANNELS, 2000.0 / math.pi)
         for a in axes:
             speed[int(a.address or 0)] = SERVO_SPEED_RAD_S * options.channel_for(a.name).us_per_rad
-        self.servo_us = FirstOrderMotors(np.full(self.CHANNELS, 1500.0), SERVO_TIME_CONSTANT_S, speed)
+        self.servo_us = self.servo_model(
+            [int(a.address or 0) for a in axes], self.CHANNELS,
+            lambda: FirstOrderMotors(np.full(self.CHANNELS, 1500.0), SERVO_TIME_CONSTANT_S, speed))
 
     def step(self, now: float, dt_s: float) -> None:
         self.move_outputs(now)
@@ -105,8 +121,9 @@ class Ssc32Simulator(_PulseController):
 
     CHANNELS = ssc32.CHANNELS
 
-    def __init__(self, options: Ssc32Options, axes: Sequence[AxisBinding], link: str | None = None) -> None:
-        super().__init__(options, axes, link)
+    def __init__(self, options: Ssc32Options, axes: Sequence[AxisBinding], link: str | None = None,
+                 physics: RealTimePhysics | None = None) -> None:
+        super().__init__(options, axes, link, physics)
         self.line = bytearray()
         self.start_us = np.zeros(self.CHANNELS)
         self.target_us = np.zeros(self.CHANNELS)
@@ -162,8 +179,9 @@ class MaestroSimulator(_PulseController):
     LENGTHS = {maestro.SET_TARGET: 3, 0x87: 3, 0x89: 3, maestro.GET_POSITION: 1, 0x93: 0, maestro.GET_ERRORS: 0,
                maestro.GO_HOME: 0, maestro.SET_MULTIPLE_TARGETS: 2}
 
-    def __init__(self, options: MaestroOptions, axes: Sequence[AxisBinding], link: str | None = None) -> None:
-        super().__init__(options, axes, link)
+    def __init__(self, options: MaestroOptions, axes: Sequence[AxisBinding], link: str | None = None,
+                 physics: RealTimePhysics | None = None) -> None:
+        super().__init__(options, axes, link, physics)
         self.crc = options.crc
         self.targets_q = np.zeros(self.CHANNELS, dtype=int)  # quarter-us; 0: off
         self.errors = 0
@@ -246,15 +264,18 @@ class DynamixelSimulator(ServoSimulator):
 
     MODEL_NUMBER = 1030  # XM430-W210
 
-    def __init__(self, options: DynamixelOptions, axes: Sequence[AxisBinding], link: str | None = None) -> None:
-        super().__init__(options, axes, link)
+    def __init__(self, options: DynamixelOptions, axes: Sequence[AxisBinding], link: str | None = None,
+                 physics: RealTimePhysics | None = None) -> None:
+        super().__init__(options, axes, link, physics)
         self.options_dxl = options
         self.ids = [int(a.address or 0) for a in axes]
         channels = [options.channel_for(a.name) for a in axes]
         home = [c.neutral_tick + c.direction * c.ticks_per_rad * a.settings.limits().home
                 for c, a in zip(channels, axes, strict=True)]
         self.ticks_per_rad = np.array([c.ticks_per_rad for c in channels])
-        self.motors = FirstOrderMotors(np.array(home), SERVO_TIME_CONSTANT_S, SERVO_SPEED_RAD_S * self.ticks_per_rad)
+        self.motors = self.servo_model(
+            list(range(len(axes))), len(axes),
+            lambda: FirstOrderMotors(np.array(home), SERVO_TIME_CONSTANT_S, SERVO_SPEED_RAD_S * self.ticks_per_rad))
         self.goal = np.array(home)
         self.torque = np.zeros(len(self.ids), dtype=bool)
         self.hardware_error = np.zeros(len(self.ids), dtype=int)
@@ -354,9 +375,9 @@ class DynamixelSimulator(ServoSimulator):
 
 
 def simulator_for(options: Ssc32Options | MaestroOptions | DynamixelOptions, axes: Sequence[AxisBinding],
-                  link: str | None = None) -> ServoSimulator:
+                  link: str | None = None, physics: RealTimePhysics | None = None) -> ServoSimulator:
     if isinstance(options, Ssc32Options):
-        return Ssc32Simulator(options, axes, link)
+        return Ssc32Simulator(options, axes, link, physics)
     if isinstance(options, MaestroOptions):
-        return MaestroSimulator(options, axes, link)
-    return DynamixelSimulator(options, axes, link)
+        return MaestroSimulator(options, axes, link, physics)
+    return DynamixelSimulator(options, axes, link, physics)

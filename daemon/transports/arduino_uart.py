@@ -25,6 +25,7 @@ import serial
 import serial_asyncio
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from tether.daemon.settings import Settings
 from tether.daemon.transports import relay_protocol as rp
 from tether.daemon.transports.base import AxisBinding, LinkState, Simulator, Transport, TransportError, WireBudget
 from tether.daemon.transports.units import TurnsMap
@@ -407,7 +408,8 @@ class ArduinoUartTransport(Transport):
         return relay_budget(self.opts, self.axes, self.slots)
 
     @classmethod
-    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> Simulator:
+    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding],
+                  settings: Settings | None = None) -> Simulator:
         from tether.daemon.sim.relay_sim import RelaySimulator  # late: the simulator imports this module
 
         assert isinstance(options, ArduinoUartOptions)

@@ -14,7 +14,7 @@ from typing import ClassVar
 
 from pydantic import BaseModel
 
-from tether.daemon.settings import AxisSettings
+from tether.daemon.settings import AxisSettings, Settings
 from tether.planners.base import FloatArray
 
 
@@ -124,8 +124,10 @@ class Transport(ABC):
         return []
 
     @classmethod
-    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> Simulator | None:
-        """A protocol-level simulator of this transport's devices for ``tetherd --sim``; None: use ``sim``."""
+    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding],
+                  settings: Settings | None = None) -> Simulator | None:
+        """A protocol-level simulator of this transport's devices for ``tetherd --sim``; None: use ``sim``.
+        ``settings`` is the whole machine, for simulators that model more than the link (the servos' physics)."""
         return None
 
     async def recover(self) -> None:

@@ -21,6 +21,7 @@ import can
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from tether.daemon.settings import Settings
 from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import (
     AxisBinding,
@@ -421,7 +422,8 @@ class OdriveCanTransport(Transport):
                           cs.budget_detail(self.opts.bitrate, len(self.nodes), feedback))
 
     @classmethod
-    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> Simulator | None:
+    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding],
+                  settings: Settings | None = None) -> Simulator | None:
         from tether.daemon.sim.odrive_can import OdriveCanSimulator  # late: the simulator imports this module
 
         assert isinstance(options, OdriveCanOptions)

@@ -22,6 +22,7 @@ import serial
 import serial_asyncio
 from pydantic import BaseModel
 
+from tether.daemon.settings import Settings
 from tether.daemon.sim.motor import FirstOrderMotors
 from tether.daemon.transports.base import AxisBinding, LinkState, Simulator, Transport, TransportError, WireBudget
 from tether.daemon.transports.servo.mapping import ServoMap
@@ -319,11 +320,18 @@ class ServoSerialTransport(Transport):
         return check_axes(options.root, axes)
 
     @classmethod
-    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> Simulator | None:
+    def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding],
+                  settings: Settings | None = None) -> Simulator | None:
         from tether.daemon.sim.servos import simulator_for
 
         assert isinstance(options, ServoSerialOptions)
-        return simulator_for(options.root, axes)
+        if options.root.physics is None:
+            return simulator_for(options.root, axes)
+        if settings is None:
+            raise TransportError(f"{name}: the physics simulator needs the machine's settings (its gait planner)")
+        from tether.daemon.sim.physics_setup import real_time_physics  # late: MuJoCo only for physics
+
+        return simulator_for(options.root, axes, physics=real_time_physics(settings, name, axes, "--sim"))
 
 
 def wire_budget(session: Session, baud: int, poll_hz: float) -> WireBudget:
