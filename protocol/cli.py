@@ -63,7 +63,7 @@ CommandFactory = Callable[..., argparse.ArgumentParser]
 #: Imported late: they use this module's helpers.
 COMMAND_MODULES: tuple[str, ...] = ("tether.protocol.cli_gcode", "tether.protocol.cli_gait",
                                      "tether.protocol.cli_lidar", "tether.protocol.cli_drone",
-                                     "tether.protocol.cli_sim")
+                                     "tether.protocol.cli_sim", "tether.protocol.cli_physics")
 
 STATE_STYLES = {
     "idle": "dim",

@@ -148,7 +148,7 @@ def test_metrics_of_a_known_recording() -> None:
     assert (m.forward_mm, m.lateral_mm) == pytest.approx((100.0, 10.0))
     assert m.course_error_rad == pytest.approx(math.atan2(10, 100))
     assert m.tilt_max_rad == pytest.approx(0.1) and not m.fell
-    assert m.slip_mm == pytest.approx([7.0, 0.0, 0.0, 0.0])
+    assert m.slip_mm == pytest.approx([7.0, 0.0, 0.0, 0.0]) and m.slip_max_mm == pytest.approx(7.0)
     assert m.peak_torque_N_m == pytest.approx(np.ones(12))
     assert m.rms_torque_N_m == pytest.approx(np.full(12, math.sqrt((np.linspace(-1, 1, 201) ** 2).mean())))
     fallen = evaluate(synthetic(1.0, 0.0), 1.0)
@@ -160,8 +160,9 @@ def test_the_creep_walks_forward_standing_and_straight() -> None:
     run = run_script(SETTINGS, scenario.script)
     m = evaluate(run.recording, run.physics.torque_limit_N_m, start_s=scenario.walk_from_s)
     assert run.finished and not m.fell
-    assert 200.0 < m.forward_mm < 400.0, m  # asked: 250 mm, plus the ramps' share
-    assert abs(m.course_error_rad) < 0.1 and abs(m.heading_change_rad) < 0.05, m
+    assert 200.0 < m.forward_mm < 300.0, m  # asked: 250 mm
+    assert m.course_error_rad is not None and abs(m.course_error_rad) < 0.1, m
+    assert abs(m.heading_change_rad) < 0.05, m
     assert m.tilt_max_rad < 0.1 and m.height_min_mm > 80.0, m
     assert float(m.peak_torque_N_m.max()) < run.physics.torque_limit_N_m  # never at the servos' limit
 

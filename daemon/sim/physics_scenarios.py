@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 from tether.planners.gait.commands import GaitKind
 
-#: Time given to rise from the rest pose to stand before walking (s).
+#: Time given to rise from the rest pose to stand before walking (s). A walk that begins while the feet still
+#: settle onto their stand points, in a gait other than the settings' default, makes the planner ask a joint for
+#: more than its speed limit (the limits layer refuses it): 10 s lets the stand finish.
 STAND_S = 10.0
-#: Time for a velocity ramp to settle (a gait cycle or so) before and after the distance is covered (s).
-RAMP_S = 6.0
 
 
 @dataclass(frozen=True)
@@ -26,15 +26,16 @@ def stand(for_s: float = STAND_S) -> Scenario:
 
 
 def walk(gait: GaitKind, distance_mm: float, speed_mm_s: float) -> Scenario:
-    """Walk ``distance_mm`` forward at ``speed_mm_s`` (the time is the distance over the speed, plus a ramp)."""
-    walk_s = distance_mm / speed_mm_s + RAMP_S / 2
+    """Walk ``distance_mm`` forward at ``speed_mm_s``. The planner ramps the speed up over a gait cycle and down
+    over another after the step: the distance lost to the first is made up by the second."""
+    walk_s = distance_mm / speed_mm_s
     line = f'walk = {{ direction = "forward", speed_mm_s = {speed_mm_s:g}, gait = "{gait}" }}'
     name = f"{gait} {distance_mm / 1000:g} m at {speed_mm_s:g} mm/s"
     return Scenario(name, _script(name, [('pose = { name = "stand" }', STAND_S), (line, walk_s)]), STAND_S)
 
 
 def turn(angle_rad: float, yaw_rate_rad_s: float, gait: GaitKind = "creep") -> Scenario:
-    turn_s = angle_rad / yaw_rate_rad_s + RAMP_S / 2
+    turn_s = angle_rad / yaw_rate_rad_s
     line = f'walk = {{ direction = "turn-left", yaw_rate_rad_s = {yaw_rate_rad_s:g}, gait = "{gait}" }}'
     name = f"turn {math.degrees(angle_rad):g} deg ({gait})"
     return Scenario(name, _script(name, [('pose = { name = "stand" }', STAND_S), (line, turn_s)]), STAND_S)

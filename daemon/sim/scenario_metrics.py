@@ -2,7 +2,9 @@
 body height and tilt over time, foot slip, servo torque against the limit, and whether the robot fell.
 
 Conventions: world frame x forward at the start, z up; mm, rad, s, N m. Heading is the body's yaw; tilt the angle
-between the body's z axis and the vertical. A foot slips when it moves horizontally while touching the floor.
+between the body's z axis and the vertical. A foot slips when it moves horizontally while touching the floor: its
+slip is the horizontal distance between where each stance began and where it ended (the compliant servos also
+make a planted foot tremble by a millimetre or so; a path length would add that up, a net distance does not).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from tether.planners.base import FloatArray
 
 #: The robot has fallen once its body tilts beyond this (rad), or once the body box touches the floor.
 FALL_TILT_RAD = 0.6
+#: Travel shorter than this (mm) has no course (a turn in place).
+MOVED_MM = 20.0
 
 
 @dataclass(frozen=True)
@@ -66,13 +70,14 @@ class Metrics:
     duration_s: float
     forward_mm: float  # travel along the starting heading
     lateral_mm: float  # travel to the left of it
-    course_error_rad: float  # direction of travel against the starting heading
+    course_error_rad: float | None  # direction of travel against the starting heading (None: it hardly moved)
     heading_change_rad: float  # yaw turned, anticlockwise positive
     height_min_mm: float
     height_mean_mm: float
     height_max_mm: float
     tilt_max_rad: float
-    slip_mm: FloatArray  # (L,) horizontal motion of each foot while it touched the floor
+    slip_mm: FloatArray  # (L,) each foot's net horizontal motion over its stances, summed
+    slip_max_mm: float  # the largest slip of any one stance
     peak_torque_N_m: FloatArray  # (A,) largest |torque|
     rms_torque_N_m: FloatArray  # (A,)
     saturated_share: FloatArray  # (A,) share of the time at the torque limit
@@ -87,28 +92,34 @@ class Metrics:
 
 
 def evaluate(rec: Recording, limit_N_m: float, *, start_s: float = 0.0) -> Metrics:
-    """The scenario's metrics: travel, heading, height and falls over the samples from ``start_s`` on (the robot
-    may lie on its belly before it stands up), torques and slip over the whole recording."""
-    k0 = int(np.searchsorted(rec.t_s, start_s))
+    """The scenario's metrics over the samples from ``start_s`` on (a walk's, once the robot stands: standing up
+    is the stand scenario's business)."""
+    rec = rec.since(start_s)
     heading = rec.heading_rad()
-    travel = rec.body_mm[-1, :2] - rec.body_mm[k0, :2]
-    h0 = float(heading[k0])
+    travel = rec.body_mm[-1, :2] - rec.body_mm[0, :2]
+    h0 = float(heading[0])
     forward = float(travel[0] * math.cos(h0) + travel[1] * math.sin(h0))
     lateral = float(-travel[0] * math.sin(h0) + travel[1] * math.cos(h0))
     tilt = rec.tilt_rad()
-    fallen = ((tilt > FALL_TILT_RAD) | rec.body_contact) & (rec.t_s >= rec.t_s[k0])
+    fallen = (tilt > FALL_TILT_RAD) | rec.body_contact
     first = int(np.argmax(fallen)) if fallen.any() else None
-    down = rec.foot_contact[1:] & rec.foot_contact[:-1]  # (N-1, L): on the floor at both ends of the interval
-    moved = np.linalg.norm(np.diff(rec.feet_mm[:, :, :2], axis=0), axis=-1)
+    stances = [stance_slips(rec.feet_mm[:, i, :2], rec.foot_contact[:, i]) for i in range(rec.feet_mm.shape[1])]
     torque = np.abs(rec.torque_N_m)
     return Metrics(
-        duration_s=float(rec.t_s[-1] - rec.t_s[k0]), forward_mm=forward, lateral_mm=lateral,
-        course_error_rad=math.atan2(lateral, forward) if math.hypot(forward, lateral) > 1.0 else 0.0,
+        duration_s=float(rec.t_s[-1] - rec.t_s[0]), forward_mm=forward, lateral_mm=lateral,
+        course_error_rad=math.atan2(lateral, forward) if math.hypot(forward, lateral) > MOVED_MM else None,
         heading_change_rad=float(heading[-1] - h0),
-        height_min_mm=float(rec.height_mm()[k0:].min()), height_mean_mm=float(rec.height_mm()[k0:].mean()),
-        height_max_mm=float(rec.height_mm()[k0:].max()), tilt_max_rad=float(tilt[k0:].max()),
-        slip_mm=(moved * down).sum(axis=0),
+        height_min_mm=float(rec.height_mm().min()), height_mean_mm=float(rec.height_mm().mean()),
+        height_max_mm=float(rec.height_mm().max()), tilt_max_rad=float(tilt.max()),
+        slip_mm=np.array([sum(x) for x in stances]), slip_max_mm=max(max(x, default=0.0) for x in stances),
         peak_torque_N_m=torque.max(axis=0), rms_torque_N_m=np.sqrt((rec.torque_N_m ** 2).mean(axis=0)),
         saturated_share=(torque >= limit_N_m * (1.0 - 1e-6)).mean(axis=0),
         peak_power_W=np.abs(rec.torque_N_m * rec.joint_rad_s).max(axis=0),
         fell=first is not None, fell_at_s=None if first is None else float(rec.t_s[first]), limit_N_m=limit_N_m)
+
+
+def stance_slips(foot_mm: FloatArray, contact: np.ndarray) -> list[float]:
+    """Per stance (a run of samples touching the floor), the foot's horizontal distance from its start to its end."""
+    edges = np.diff(np.concatenate([[0], contact.astype(int), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [float(np.linalg.norm(foot_mm[e] - foot_mm[s])) for s, e in zip(starts, ends, strict=True)]

@@ -47,10 +47,11 @@ def test_creep_walks_forward_through_tetherd_without_falling(rig: PhysicsRig, te
     assert [fed_back[n] for n in physics_rad] == pytest.approx(list(physics_rad.values()), abs=0.05)
     wait_status(daemon, lambda s: s["state"] == "idle", "the walk to end", 40.0)
     assert call(daemon, "status")["reason"] is None
-    metrics = evaluate(rig.recording().since(started_s), 1.0, start_s=started_s + scenario.walk_from_s)
+    metrics = evaluate(rig.recording(), 1.0, start_s=started_s + scenario.walk_from_s)
     assert not metrics.fell
     assert metrics.forward_mm > 80.0, metrics
-    assert abs(metrics.course_error_rad) < COURSE_RAD and metrics.tilt_max_rad < TILT_RAD, metrics
+    assert metrics.course_error_rad is not None and abs(metrics.course_error_rad) < COURSE_RAD, metrics
+    assert metrics.tilt_max_rad < TILT_RAD, metrics
     assert metrics.height_min_mm > 70.0  # it walked standing up
     assert float(metrics.peak_torque_N_m.max()) <= 1.0 + 1e-9
 
