@@ -5,12 +5,13 @@ for the protocol simulator, another for physics), and tetherd (a subprocess) dri
 from __future__ import annotations
 
 import re
+import tomllib
 from pathlib import Path
 
 from tests.e2e_util import Daemon, StartDaemon
 from tests.hil.servo_rig import SimThread
 from tests.servo_util import EXAMPLES
-from tether.daemon.settings import load_settings
+from tether.daemon.settings import parse_settings
 from tether.daemon.sim.physics_setup import real_time_physics
 from tether.daemon.sim.scenario_metrics import Recording
 from tether.daemon.sim.servos import DynamixelSimulator, simulator_for
@@ -21,12 +22,14 @@ SETTINGS = EXAMPLES / "spider-physics.toml"
 
 
 class PhysicsRig:
-    def __init__(self, folder: Path, settings: Path = SETTINGS) -> None:
-        self.text = settings.read_text(encoding="utf-8")
-        machine = load_settings(settings)
+    def __init__(self, folder: Path, torque_limit_N_m: float = 1.0) -> None:
+        """The example's robot, its servos' stall torque ``torque_limit_N_m``."""
+        self.text = SETTINGS.read_text(encoding="utf-8").replace(
+            "torque_limit_N_m = 1.0 ", f"torque_limit_N_m = {torque_limit_N_m!r} ")
+        machine = parse_settings(tomllib.loads(self.text), str(SETTINGS))
         axes = [b for _, b in bound_axes(machine.axes, "servos")]
         options = ServoSerialOptions.model_validate(machine.transports["servos"].options).root
-        self.physics = real_time_physics(machine, "servos", axes, str(settings), record=True)
+        self.physics = real_time_physics(machine, "servos", axes, str(SETTINGS), record=True)
         self.thread = SimThread()
         sim = simulator_for(options, axes, str(folder / "dynamixel-tty"), physics=self.physics)
         assert isinstance(sim, DynamixelSimulator)
@@ -35,10 +38,7 @@ class PhysicsRig:
         self.closed = False
 
     def start_daemon(self, tetherd: StartDaemon) -> Daemon:
-        # The simulated bus answers from a Python thread that shares two cores with tetherd and physics: allow
-        # it 0.5 s per reply (reply timeouts are test_servo.py's subject, not this one's).
-        text = re.sub(r'(?m)^port = ".*"$', f'port = "{self.port}"\ntimeout_s = 0.5', self.text)
-        return tetherd(config_text=text, sim=False)
+        return tetherd(config_text=re.sub(r'(?m)^port = ".*"$', f'port = "{self.port}"', self.text), sim=False)
 
     def recording(self) -> Recording:
         """Stops the simulation and hands over what physics recorded."""

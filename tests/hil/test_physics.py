@@ -5,6 +5,7 @@ the ones physics produced. Short versions of the scenarios (the full ones run of
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -54,6 +55,26 @@ def test_creep_walks_forward_through_tetherd_without_falling(rig: PhysicsRig, te
     assert metrics.tilt_max_rad < TILT_RAD, metrics
     assert metrics.height_min_mm > 70.0  # it walked standing up
     assert float(metrics.peak_torque_N_m.max()) <= 1.0 + 1e-9
+
+
+def test_servos_too_weak_to_stand_fault_visibly_in_tetherd(tmp_path: Path, tetherd: StartDaemon) -> None:
+    rig = PhysicsRig(tmp_path, torque_limit_N_m=0.15)
+    try:
+        daemon = rig.start_daemon(tetherd)
+        started_s = rig.physics.world.time_s
+        call(daemon, "load", {"program": sc.stand(3.0).script, "name": "stand"})
+        call(daemon, "start")
+        status = wait_status(daemon, lambda s: s["state"] in ("fault", "idle"), "the stand to end", 30.0)
+        # The servos cannot follow their goals: tetherd's following-error check on what it reads back trips.
+        assert status["state"] == "fault", status
+        assert re.search(r"leg\d\.(femur|tibia) \(Dynamixel id \d+\) is [\d.]+ rad from its setpoint",
+                         status["reason"] or ""), status["reason"]
+        assert status["job"] is not None
+        metrics = evaluate(rig.recording(), 0.15, start_s=started_s)
+    finally:
+        rig.close()
+    assert metrics.fell and metrics.height_max_mm < 60.0  # the body never rose off the floor
+    assert float(metrics.saturated_share.max()) > 0.5
 
 
 def test_tetherd_sim_runs_the_physics_simulator_itself(hil: StartHil) -> None:
