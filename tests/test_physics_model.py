@@ -5,6 +5,7 @@ scenarios: the creep (wave gait) walks forward standing, and servos too weak for
 from __future__ import annotations
 
 import math
+import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -114,13 +115,13 @@ def test_physics_that_falls_behind_the_wall_clock_says_so_and_catches_up() -> No
         deadline = 0
         while world.time_s < 0.049 and deadline < 500:
             deadline += 1
-            physics._stop.wait(0.01)
+            time.sleep(0.01)
         assert world.time_s == pytest.approx(0.05, abs=SPIDER.model.opt.timestep)
         assert physics.dropped_s == 0.0
         now[0] = 5.05  # the thread was not scheduled for 5 s: that time is given up, not stepped through
         while physics.dropped_s == 0.0 and deadline < 1000:
             deadline += 1
-            physics._stop.wait(0.01)
+            time.sleep(0.01)
     finally:
         physics.stop()
     assert physics.dropped_s == pytest.approx(5.0, abs=MAX_LAG_S)

@@ -41,6 +41,15 @@ def turn(angle_rad: float, yaw_rate_rad_s: float, gait: GaitKind = "creep") -> S
     return Scenario(name, _script(name, [('pose = { name = "stand" }', STAND_S), (line, turn_s)]), STAND_S)
 
 
+def trot_then_turn(walk_s: float, turn_s: float, speed_mm_s: float = 40.0, yaw_rate_rad_s: float = 0.3) -> Scenario:
+    """The trot forward, then turning left in place with the trot (a short tour for the HIL harness)."""
+    walk = f'walk = {{ direction = "forward", speed_mm_s = {speed_mm_s:g}, gait = "trot" }}'
+    turn = f'walk = {{ direction = "turn-left", yaw_rate_rad_s = {yaw_rate_rad_s:g}, gait = "trot" }}'
+    name = "trot, then turn"
+    return Scenario(name, _script(name, [('pose = { name = "stand" }', STAND_S), (walk, walk_s), (turn, turn_s)]),
+                    STAND_S)
+
+
 def _script(name: str, steps: list[tuple[str, float]]) -> str:
     body = "".join(f"\n[[steps]]\n{line}\nfor_s = {for_s:g}\n" for line, for_s in steps)
     return f'name = "{name}"\n{body}'

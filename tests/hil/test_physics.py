@@ -57,6 +57,21 @@ def test_creep_walks_forward_through_tetherd_without_falling(rig: PhysicsRig, te
     assert float(metrics.peak_torque_N_m.max()) <= 1.0 + 1e-9
 
 
+def test_trot_and_turn_through_tetherd_without_falling(rig: PhysicsRig, tetherd: StartDaemon) -> None:
+    daemon = rig.start_daemon(tetherd)
+    scenario = sc.trot_then_turn(walk_s=4.0, turn_s=6.0)
+    call(daemon, "load", {"program": scenario.script, "name": scenario.name})
+    started_s = rig.physics.world.time_s
+    call(daemon, "start")
+    wait_status(daemon, lambda s: s["state"] == "idle", "the tour to end", 60.0)
+    assert call(daemon, "status")["reason"] is None
+    metrics = evaluate(rig.recording(), 1.0, start_s=started_s + scenario.walk_from_s)
+    assert not metrics.fell and metrics.tilt_max_rad < TILT_RAD, metrics
+    assert 100.0 < metrics.forward_mm < 250.0, metrics  # 4 s at 40 mm/s, ramps included
+    assert metrics.heading_change_rad > 0.6, metrics  # turned left (the stop between walk and turn takes time)
+    assert metrics.height_min_mm > 70.0
+
+
 def test_servos_too_weak_to_stand_fault_visibly_in_tetherd(tmp_path: Path, tetherd: StartDaemon) -> None:
     rig = PhysicsRig(tmp_path, torque_limit_N_m=0.15)
     try:
