@@ -4,6 +4,7 @@ scenarios: the creep (wave gait) walks forward standing, and servos too weak for
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 import tomllib
@@ -17,15 +18,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.ik_oracle import foot_of
+from tests.servo_util import drive
 from tether.daemon.settings import SettingsError, load_settings, parse_settings
 from tether.daemon.sim import physics_scenarios as sc
 from tether.daemon.sim.physics_offline import run_script
 from tether.daemon.sim.physics_options import PhysicsOptions
 from tether.daemon.sim.physics_servos import MAX_LAG_S, RealTimePhysics
-from tether.daemon.sim.physics_setup import physics_setup
+from tether.daemon.sim.physics_setup import physics_setup, real_time_physics
 from tether.daemon.sim.scenario_metrics import Recording, evaluate
+from tether.daemon.sim.servos import simulator_for
 from tether.daemon.sim.spider_model import M_PER_MM
 from tether.daemon.sim.spider_world import SpiderWorld
+from tether.daemon.transports.base import bound_axes
+from tether.daemon.transports.servo.options import ServoSerialOptions
+from tether.daemon.transports.servo_serial import ServoSerialTransport
 from tether.planners.gait.config import build_chains
 from tether.planners.gait.fabrik import forward_kinematics
 
@@ -178,3 +184,37 @@ def test_servos_too_weak_for_the_robot_cannot_stand_it_up() -> None:
     assert slumped.fell and slumped.height_max_mm < 60.0  # the body lies on the floor
     assert float(slumped.saturated_share.max()) > 0.5  # the servos strained at their limit
     assert isinstance(weak.physics, PhysicsOptions)
+
+
+def test_an_ssc32_simulator_with_physics_moves_the_joints_through_its_channel_map(tmp_path: Path) -> None:
+    """The pulse controllers take the same backing: group moves on the pty turn the model's joints, through the
+    SSC-32U example's channel table (mirrored femurs and tibias, offset neutrals)."""
+    ssc32 = tomllib.loads((EXAMPLE.parent / "spider-ssc32.toml").read_text(encoding="utf-8"))
+    data = example_data()
+    options = ssc32["transports"]["servos"]["options"]
+    data["transports"]["servos"]["options"] = {**options, "physics": {}}  # the physics defaults
+    machine = parse_settings(data, "spider-ssc32-physics")
+    axes = [b for _, b in bound_axes(machine.axes, "servos")]
+    physics = real_time_physics(machine, "servos", axes, "test")
+    order = [a.name for a in axes]
+    target = np.array([a.settings.limits().home for a in axes])
+    target[[order.index(f"{leg}.coxa") for leg in ("leg1", "leg2", "leg3", "leg4")]] = (0.3, -0.2, 0.25, -0.35)
+
+    async def body() -> None:
+        sim = simulator_for(ServoSerialOptions.model_validate(data["transports"]["servos"]["options"]).root, axes,
+                            str(tmp_path / "ssc32-tty"), physics=physics)
+        reached = await sim.start()
+        transport = ServoSerialTransport("servos", reached, axes)
+        try:
+            await transport.open()
+            await drive(transport, lambda t: target, 1.0, dt_s=0.01)
+        finally:
+            await transport.close()
+            await sim.stop()
+
+    asyncio.run(body())
+    rad = dict(zip(SPIDER.axes, physics.state()[0], strict=True))
+    # The coxas turn level, with no load: they reach their targets. Every joint turned the commanded way.
+    for leg, want in zip(("leg1", "leg2", "leg3", "leg4"), (0.3, -0.2, 0.25, -0.35), strict=True):
+        assert rad[f"{leg}.coxa"] == pytest.approx(want, abs=0.02)
+    assert [rad[n] for n in order] == pytest.approx(list(target), abs=0.15)
