@@ -1,8 +1,8 @@
 """Servo controllers on a pty, each speaking its real wire protocol: an SSC-32U, a Pololu Maestro and a chain of
 Dynamixel X-series servos. Each parses what the host sends, moves its servos (``ServoModel``: velocity-limited
 first-order models, or the joints of the robot's physics model, ``physics_servos``) and answers queries or status
-packets as the device would. Fault injection: the pty
-vanishes or comes back (``port``), bytes are garbled (``port.garble``), a Dynamixel reports a hardware error.
+packets as the device would. Fault injection: the pty vanishes or comes back (``port``), bytes are garbled
+(``port.garble``), a Dynamixel reports a hardware error.
 """
 
 from __future__ import annotations
