@@ -4,6 +4,8 @@ simulators survive reloads that leave them alone; the wire budget refuses what t
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 
 import pytest
 
@@ -149,3 +151,17 @@ def test_tetherd_comes_up_in_fault_when_the_boards_do_not_answer(tetherd: StartD
             assert (await client.call("status"))["state"] == "fault"
 
     run(body())
+
+
+def test_servo_simulators_need_no_physics_extra() -> None:
+    """MuJoCo is the `physics` extra: without it the servo controllers' simulators still load and start."""
+    code = ("import sys, asyncio; sys.modules['mujoco'] = None\n"
+            "from tether.daemon.sim.servos import simulator_for\n"
+            "from tether.daemon.transports.servo.options import Ssc32Options\n"
+            "async def main():\n"
+            "    sim = simulator_for(Ssc32Options(protocol='ssc32', port='/dev/null'), [])\n"
+            "    await sim.start(); await sim.stop()\n"
+            "asyncio.run(main())\n"
+            "import mujoco\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1 and "import of mujoco halted" in done.stderr, done.stderr

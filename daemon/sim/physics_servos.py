@@ -13,12 +13,15 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tether.daemon.sim.spider_world import Frame, SpiderWorld
 from tether.daemon.transports.servo.mapping import ServoMap
 from tether.planners.base import FloatArray
+
+if TYPE_CHECKING:  # MuJoCo is an extra: the servo simulators without physics must not need it
+    from tether.daemon.sim.spider_world import Frame, SpiderWorld
 
 log = logging.getLogger(__name__)
 
