@@ -162,6 +162,6 @@ def test_servo_simulators_need_no_physics_extra() -> None:
             "    sim = simulator_for(Ssc32Options(protocol='ssc32', port='/dev/null'), [])\n"
             "    await sim.start(); await sim.stop()\n"
             "asyncio.run(main())\n"
-            "import mujoco\n")
+            "print('started and stopped')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 1 and "import of mujoco halted" in done.stderr, done.stderr
+    assert done.returncode == 0 and done.stdout == "started and stopped\n", done.stderr
