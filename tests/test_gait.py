@@ -236,6 +236,30 @@ def test_a_gait_script_runs_to_its_end_and_settles() -> None:
         robot.planner.prepare(JobSource(name="t", text="name = 'nothing'"))
 
 
+@pytest.mark.parametrize("stand_s", [1.0, 2.0, 5.0])
+def test_a_script_step_in_the_other_gait_waits_for_a_settled_stand(stand_s: float) -> None:
+    """A trot step after a stand too short to settle (the creep, the settings' gait, still stepping its feet onto
+    the stand points): the trot starts once the robot stands settled, and walks its whole step. It used to take
+    over mid-swing, and the limits layer faulted on a femur's jump."""
+    script = f"""
+        [[steps]]
+        pose = {{ name = "stand" }}
+        for_s = {stand_s}
+        [[steps]]
+        walk = {{ direction = "forward", speed_mm_s = 40.0, gait = "trot" }}
+        for_s = 6.0
+    """
+    robot = Robot(script)
+    assert robot.run(40.0)  # the limits layer raises on any setpoint the servos cannot follow
+    walking = [i for i, t in enumerate(robot.ticks) if np.any(t["velocity"])]
+    assert robot.planner.gait == "trot" and walking
+    assert not robot.ticks[walking[0] - 1]["swinging"]  # the walk began from a stand, nothing in the air
+    moving = [robot.ticks[i] for i in walking]
+    walked_s = len(moving) * DT
+    assert walked_s > 6.0  # the step's whole time, ramps after it included
+    assert {frozenset(t["swinging"]) for t in moving} - {frozenset()} <= {frozenset(d) for d in DIAGONALS}
+
+
 def test_a_fault_rejoins_from_where_the_servos_stopped() -> None:
     robot = Robot()
     robot.stand()

@@ -8,9 +8,8 @@ from dataclasses import dataclass
 
 from tether.planners.gait.commands import GaitKind
 
-#: Time given to rise from the rest pose to stand before walking (s). A walk that begins while the feet still
-#: settle onto their stand points, in a gait other than the settings' default, makes the planner ask a joint for
-#: more than its speed limit (the limits layer refuses it): 10 s lets the stand finish.
+#: Time given to rise from the rest pose to stand before walking (s): the rise and the feet settling onto their
+#: stand points take about 9 s, so a walk's own time starts from a settled stand.
 STAND_S = 10.0
 
 

@@ -156,6 +156,7 @@ class GaitPlanner(Planner):
         self.applied = np.zeros(3)
         self.ramp_to = np.zeros(3)
         self.gait = o.gait
+        self.next_gait: c.GaitKind | None = None  # a script's new gait, taken up once the robot stands settled
         self.phase = 0.0
         self.swinging = np.zeros(len(self.legs), dtype=bool)
         self.ghost = np.zeros((len(self.legs), 2))
@@ -254,7 +255,13 @@ class GaitPlanner(Planner):
         if self._job is None:
             raise JobError("no job loaded")
         self.motion = motion
-        target = self._script_or_live(dt_s, motion)
+        # Another gait's schedule would read a swing in progress (or the creep's body shift) as its own: a script's
+        # new gait starts from a settled stand, and its step (and the script's clock) waits for it.
+        if self.next_gait is not None and self._settled():
+            self.gait, self.next_gait = self.next_gait, None
+        target = self._script_or_live(dt_s, motion) if self.next_gait is None else np.zeros(3)
+        if self.next_gait is not None:
+            target = np.zeros(3)
         if np.any(target) and not np.array_equal(target, self.applied) and not (
                 self.velocity.at_rest and self._standing()):
             # A new walking velocity starts from a stand: the body risen, the feet settled on their stand points,
@@ -312,7 +319,8 @@ class GaitPlanner(Planner):
         else:
             command = step.walk or step.move
             assert command is not None
-            self.gait = command.gait or self.gait
+            if command.gait is not None and command.gait != self.gait:
+                self.next_gait = command.gait
             self.command = np.array(command.velocity())
 
     def _plan_ramp(self, target: FloatArray) -> None:
