@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
-	$(BIN)/python -m pip install --quiet -e '.[test,dev,bench,plot]'
+	$(BIN)/python -m pip install --quiet -e '.[test,dev,bench,plot,web,browser]'
 	touch $(STAMP)
 
 DEMO = $(BIN)/python examples/demo.py --socket $(SOCKET)
@@ -68,11 +68,11 @@ bench: $(STAMP)
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 TYPECHECK := build/typecheck
-MODULES = $(shell find daemon protocol planners -name '*.py' | sed 's|\.py$$||; s|/__init__$$||; s|/|.|g; s|^|-m tether.|')
+MODULES = $(shell find daemon protocol planners web -name '*.py' | sed 's|\.py$$||; s|/__init__$$||; s|/|.|g; s|^|-m tether.|')
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	mkdir -p $(TYPECHECK)/tether
-	for pkg in daemon protocol planners; do ln -sfn $(CURDIR)/$$pkg $(TYPECHECK)/tether/$$pkg; done
+	for pkg in daemon protocol planners web; do ln -sfn $(CURDIR)/$$pkg $(TYPECHECK)/tether/$$pkg; done
 	MYPYPATH=$(TYPECHECK) $(BIN)/mypy $(MODULES)
 
 clean:

@@ -14,6 +14,7 @@ import io
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -40,6 +41,7 @@ from tether.planners.gcode.preflight import CableRange, Report, preflight
 from tether.planners.gcode.ramp import OffsetRamp
 from tether.planners.gcode.runner import PathStore, Runner
 from tether.planners.gcode.stream import ProgramReader, ResumePoint, start_point
+from tether.planners.gcode.tension import TensionCheck
 
 log = logging.getLogger(__name__)
 
@@ -133,6 +135,8 @@ class GcodePlanner(Planner):
         self._speed = 1.0
         self._slicer_percent: float | None = None
         self._done_before_mm = 0.0  # path driven before the point this run started from (a resume)
+        self._tension = TensionCheck(self._geometry, options.tension()) if options.tension_check != "off" else None
+        self._point = np.array([*options.home_mm, 0.0])  # x, y, z, e of the last step, for the `print` topic
 
     @classmethod
     def check_axes(cls, options: BaseModel, axes: AxisSpec) -> list[tuple[str, str]]:
@@ -302,6 +306,7 @@ class GcodePlanner(Planner):
         if stop:
             direction = self._runner.cursor.direction
         point, velocity, at_rest = self._runner.step(dt_s, direction, stop)
+        self._point = point
         before = self._trims.value.copy()
         self._trims.step(dt_s, opts.trim_speed_mm_s, opts.trim_accel_mm_s2)
         position = self._setpoint(point) + self._approach.value
@@ -330,8 +335,7 @@ class GcodePlanner(Planner):
     def progress(self) -> tuple[float, float, float]:
         if self._job is None:
             return 0.0, 0.0, 0.0
-        total = max(self._job.report["path_length_mm"], 1e-9)
-        done = min(self._done_mm() / total, 1.0)
+        done = self.progress_share()
         c = self._runner.cursor
         # The rate: how fast the path goes by, as a multiple of the program's own pace (the speed factor).
         rate = c.direction * self._speed if c.speed_mm_s > 0.0 else 0.0
@@ -388,6 +392,27 @@ class GcodePlanner(Planner):
             record["line"] = resume["line"]
             record["last_done_line"] = resume["last_done_line"]
         return record
+
+    def topics(self) -> dict[str, Callable[[], dict[str, Any]]]:
+        return {"print": self._print_sample}
+
+    def _print_sample(self) -> dict[str, Any]:
+        """The effector where the last step put it, the static tensions that hold it there (when the tension
+        check is on: one small NNLS, between ticks) and the job's progress."""
+        x, y, z, e = (float(v) for v in self._point)
+        sample: dict[str, Any] = {"cables": list(self._opts.cables), "effector_mm": [x, y, z], "e_mm": e,
+                                  "progress": self.progress_share(), "tension_min_n": self._opts.tension_min_n,
+                                  "tension_max_n": self._opts.tension_max_n}
+        if self._tension is not None:
+            held = self._tension.lightest(self._point[:3])
+            sample["tensions_n"] = [round(float(t), 3) for t in held.tensions_n]
+            sample["tension_feasible"] = held.feasible
+        return sample
+
+    def progress_share(self) -> float:
+        if self._job is None:
+            return 0.0
+        return min(self._done_mm() / max(float(self._job.report["path_length_mm"]), 1e-9), 1.0)
 
     def _resume_record(self) -> dict[str, Any] | None:
         """Where to continue from: the line in progress, the modal state before it, the physical position at its

@@ -84,6 +84,31 @@ class TensionCheck:
         tensions = low + solution[:n]
         return TensionResult(bool(residual <= RESIDUAL_N * max(1.0, self._wrench[2])), tensions, float(residual))
 
+    def lightest(self, point: FloatArray) -> TensionResult:
+        """A tension set for display, near the least the cables may carry: least squares from every cable at
+        ``min_n``, clamping the cables that leave the bounds and solving again for the rest (a few tiny solves,
+        microseconds). When that finds no set in bounds, the exact test's set."""
+        a = self._matrix(point)
+        low, high = self.limits.min_n, self.limits.max_n
+        t = np.full(a.shape[1], low)
+        free = np.ones(a.shape[1], dtype=bool)
+        for _ in range(a.shape[1]):
+            af = a[:, free]
+            rhs = self._wrench - a[:, ~free] @ t[~free] - af @ np.full(af.shape[1], low)
+            try:
+                t[free] = low + af.T @ np.linalg.solve(af @ af.T, rhs)
+            except np.linalg.LinAlgError:
+                break
+            out = free & ((t < low - 1e-9) | (t > high + 1e-9))
+            if not out.any():
+                residual = float(np.linalg.norm(a @ t - self._wrench))
+                if residual <= RESIDUAL_N * max(1.0, self._wrench[2]):
+                    return TensionResult(True, t, residual)
+                break
+            t[out] = np.clip(t[out], low, high)
+            free &= ~out
+        return self.solve(point)
+
     def infeasible(self, points: FloatArray) -> FloatArray:
         """Indices of the (k, 3) points where no tension set within the bounds holds the effector."""
         if len(points) == 0:

@@ -1,0 +1,369 @@
+"""What the page draws, as plain primitives, from the settings in force and telemetry samples. Pure math, no I/O.
+
+The browser is a thin renderer: it gets ``spheres``, ``segments``, ``strokes`` and ``points`` in the machine frame
+(mm, z up) with colours, keyed by an id it keeps its three.js objects under. Everything that needs the machine's
+geometry (anchors, kinematic chains, rotor layout, beam directions) is worked out here, where it is tested.
+
+A scene is built by ``scene_for(settings)`` from ``settings.get``'s ``settings``; it names the topics it follows,
+takes their samples with ``update(topic, sample)`` and gives the primitives with ``primitives()``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from tether.planners.base import FloatArray
+from tether.planners.drone import DroneOptions
+from tether.planners.gait.config import GaitOptions
+from tether.planners.gcode.options import GcodeOptions
+from tether.planners.lidar import LidarOptions
+from tether.planners.scene import directions_in_plane
+
+Primitive = dict[str, Any]
+
+#: Decimals kept of every coordinate sent to the browser (0.1 mm is far below a pixel).
+DECIMALS = 1
+GREY = "#8a8f98"
+ANCHOR = "#f0c040"
+EFFECTOR = "#ff5050"
+PATH = "#40c0ff"
+BODY = "#d0d0d0"
+FOOT_STANCE = "#50d070"
+FOOT_SWING = "#ff9040"
+HIT = "#ff4080"
+BEAM = "#ffe080"
+#: The drone's settings give no airframe: it is drawn as an X quad of this arm length (a drawing, not a model).
+DRONE_ARM_MM = 250.0
+ROTOR_RADIUS_MM = 110.0
+
+
+def _mm(points: ArrayLike) -> list[Any]:
+    rounded: list[Any] = np.round(np.asarray(points, dtype=float), DECIMALS).tolist()
+    return rounded
+
+
+def tension_color(tension_n: float, min_n: float, max_n: float) -> str:
+    """Blue at the least tension that keeps a cable taut, through green, to red at the most it may carry;
+    outside the range the end colours (a cable that would go slack reads blue, one over its limit red)."""
+    share = 0.0 if max_n <= min_n else min(max((tension_n - min_n) / (max_n - min_n), 0.0), 1.0)
+    # Hue from 240° (blue) to 0° (red), full saturation, as RGB.
+    hue = (1.0 - share) * 240.0
+    sector, frac = divmod(hue / 60.0, 1.0)
+    up, down = frac, 1.0 - frac
+    rgb = [(1, up, 0), (down, 1, 0), (0, 1, up), (0, down, 1), (up, 0, 1), (1, 0, down)][int(sector) % 6]
+    return "#" + "".join(f"{round(255 * c):02x}" for c in rgb)
+
+
+class Trail:
+    """A bounded, decimated record of a moving point, as strokes (the pen lifts between them).
+
+    A point closer than ``step_mm`` to the last one kept is skipped. When more than ``max_points`` are kept,
+    every stroke is thinned to every second point (its ends kept) and ``step_mm`` doubles, so an old part of the
+    path gets coarser and memory stays bounded however long the job runs.
+    """
+
+    def __init__(self, max_points: int = 3000, step_mm: float = 0.5) -> None:
+        if max_points < 4:
+            raise ValueError("a trail needs room for at least 4 points")
+        self.max_points = max_points
+        self.step_mm = step_mm
+        self.strokes: list[list[tuple[float, float, float]]] = []
+        self.count = 0
+        self.down = False
+
+    def lift(self) -> None:
+        self.down = False
+
+    def add(self, point: FloatArray | Sequence[float]) -> None:
+        p = (float(point[0]), float(point[1]), float(point[2]))
+        if not self.down:
+            self.strokes.append([p])
+            self.down = True
+            self.count += 1
+        else:
+            last = self.strokes[-1][-1]
+            if math.dist(last, p) < self.step_mm:
+                return
+            self.strokes[-1].append(p)
+            self.count += 1
+        if self.count > self.max_points:
+            self._thin()
+
+    def _thin(self) -> None:
+        thinned = []
+        for stroke in self.strokes:
+            kept = stroke[::2]
+            if len(stroke) > 1 and kept[-1] != stroke[-1]:
+                kept.append(stroke[-1])
+            thinned.append(kept)
+        # Strokes of one point are dots nobody sees at this scale; the newest is kept (the pen may be on it).
+        self.strokes = [s for s in thinned[:-1] if len(s) > 1] + thinned[-1:]
+        self.count = sum(map(len, self.strokes))
+        self.step_mm *= 2.0
+
+    def clear(self) -> None:
+        self.strokes = []
+        self.count = 0
+        self.down = False
+
+
+class Scene:
+    """A machine's drawing. Subclasses name their topics and turn samples into primitives."""
+
+    kind = "none"
+    topics: tuple[str, ...] = ()
+
+    def update(self, topic: str, sample: dict[str, Any]) -> None:
+        """Take one sample of a topic this scene follows (others are ignored)."""
+
+    def primitives(self) -> list[Primitive]:
+        return []
+
+    def extent_mm(self) -> tuple[list[float], list[float]]:
+        """A box around the machine, for framing the camera."""
+        return [-500.0, -500.0, 0.0], [500.0, 500.0, 500.0]
+
+
+class PrinterScene(Scene):
+    """The cable printer: anchors, cables from each anchor to its attach point on the effector (coloured by
+    the tension the tension check finds holding the effector there), the effector and the path printed so far
+    (where the filament axis advanced)."""
+
+    kind = "printer"
+    topics = ("print",)
+
+    def __init__(self, options: GcodeOptions, trail: Trail | None = None) -> None:
+        self.cables = options.cables
+        self.anchors = np.array([options.anchors_mm[c] for c in self.cables], dtype=float)
+        self.attach = np.array([options.attach_mm.get(c, (0.0, 0.0, 0.0)) for c in self.cables], dtype=float)
+        self.effector = np.array(options.home_mm, dtype=float)
+        self.tensions_n: list[float] | None = None
+        self.limits_n = (options.tension_min_n, options.tension_max_n)
+        self.trail = trail or Trail()
+        self._e_mm: float | None = None
+
+    def update(self, topic: str, sample: dict[str, Any]) -> None:
+        if topic != "print":
+            return
+        before, self.effector = self.effector, np.array(sample["effector_mm"], dtype=float)
+        tensions = sample.get("tensions_n")
+        self.tensions_n = list(tensions) if tensions is not None else None
+        e = float(sample.get("e_mm", 0.0))
+        if self._e_mm is not None and e > self._e_mm + 1e-9:
+            # Filament went out between the two samples: the bead runs from where the effector was.
+            if not self.trail.down:
+                self.trail.add(before)
+            self.trail.add(self.effector)
+        else:
+            self.trail.lift()
+        self._e_mm = e
+
+    def cable_colors(self) -> list[str]:
+        if self.tensions_n is None:
+            return [GREY] * len(self.cables)
+        lo, hi = self.limits_n
+        return [tension_color(t, lo, hi) for t in self.tensions_n]
+
+    def primitives(self) -> list[Primitive]:
+        ends = self.effector[None, :] + self.attach
+        return [
+            {"kind": "spheres", "id": "anchors", "centers_mm": _mm(self.anchors), "radius_mm": 40.0,
+             "color": ANCHOR},
+            {"kind": "segments", "id": "cables", "segments_mm": _mm(np.stack([self.anchors, ends], axis=1)),
+             "colors": self.cable_colors()},
+            {"kind": "spheres", "id": "effector", "centers_mm": _mm([self.effector]), "radius_mm": 35.0,
+             "color": EFFECTOR},
+            {"kind": "strokes", "id": "path", "strokes_mm": [_mm(s) for s in self.trail.strokes if len(s) > 1],
+             "color": PATH},
+        ]
+
+    def extent_mm(self) -> tuple[list[float], list[float]]:
+        return self.anchors.min(axis=0).tolist(), self.anchors.max(axis=0).tolist()
+
+
+def _rotation(axis: FloatArray, angle_rad: float) -> FloatArray:
+    """Rodrigues' rotation matrix about a unit axis."""
+    x, y, z = axis
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    rotation: FloatArray = np.eye(3) + math.sin(angle_rad) * k + (1.0 - math.cos(angle_rad)) * (k @ k)
+    return rotation
+
+
+def leg_joints(options: GaitOptions, leg: str, angles_rad: Sequence[float]) -> FloatArray:
+    """Forward kinematics of one leg, body frame, mm: the mount, then the end of every bone (the last is the
+    foot). Each joint turns about its axis, fixed in the parent's frame; its bone then lies turned with it."""
+    spec = options.legs[leg]
+    frame = _rotation(np.array([0.0, 0.0, 1.0]), spec.mount_yaw_rad)
+    here = np.array(spec.mount_mm, dtype=float)
+    points = [here]
+    for joint, angle in zip(options.joints_of(leg), angles_rad, strict=True):
+        axis = np.array(joint.rotation_axis, dtype=float)
+        frame = frame @ _rotation(axis / np.linalg.norm(axis), float(angle))
+        here = here + frame @ np.array(joint.bone_mm, dtype=float)
+        points.append(here)
+    return np.array(points)
+
+
+class SpiderScene(Scene):
+    """The spider in its body frame: the body outline through the leg mounts, each leg joint by joint from the
+    joint setpoints, the feet (stance or swing from the gait's ``feet`` topic) and the support polygon."""
+
+    kind = "spider"
+    topics = ("setpoints", "feet")
+
+    def __init__(self, options: GaitOptions) -> None:
+        self.options = options
+        self.legs = list(options.legs)
+        self.axes = options.axis_names()
+        self.angles = {leg: [j.seed_rad for j in options.joints_of(leg)] for leg in self.legs}
+        self.swinging = [False] * len(self.legs)
+
+    def update(self, topic: str, sample: dict[str, Any]) -> None:
+        if topic == "setpoints":
+            position = dict(zip(sample["axes"], sample["position"], strict=True))
+            for leg in self.legs:
+                names = [f"{leg}.{j.name}" for j in self.options.joints_of(leg)]
+                if all(n in position for n in names):
+                    self.angles[leg] = [float(position[n]) for n in names]
+        elif topic == "feet":
+            self.swinging = [bool(s) for s in sample["swinging"]]
+
+    def joints(self) -> list[FloatArray]:
+        return [leg_joints(self.options, leg, self.angles[leg]) for leg in self.legs]
+
+    def primitives(self) -> list[Primitive]:
+        chains = self.joints()
+        mounts = [c[0] for c in chains]
+        feet = np.array([c[-1] for c in chains])
+        bones = [[c[i], c[i + 1]] for c in chains for i in range(len(c) - 1)]
+        stance = [f for f, s in zip(feet, self.swinging, strict=True) if not s]
+        return [
+            {"kind": "strokes", "id": "body", "strokes_mm": [_mm([*mounts, mounts[0]])], "color": BODY},
+            {"kind": "segments", "id": "legs", "segments_mm": _mm(bones), "colors": [BODY] * len(bones)},
+            {"kind": "spheres", "id": "joints", "centers_mm": _mm([p for c in chains for p in c[1:-1]]),
+             "radius_mm": 6.0, "color": GREY},
+            {"kind": "spheres", "id": "feet", "centers_mm": _mm(feet), "radius_mm": 8.0,
+             "colors": [FOOT_SWING if s else FOOT_STANCE for s in self.swinging]},
+            {"kind": "strokes", "id": "support",
+             "strokes_mm": [_mm([*stance, stance[0]])] if len(stance) >= 3 else [], "color": FOOT_STANCE},
+        ]
+
+    def extent_mm(self) -> tuple[list[float], list[float]]:
+        return [-250.0, -250.0, -150.0], [250.0, 250.0, 100.0]
+
+
+def rotor_centers(position_mm: FloatArray | Sequence[float], yaw_rad: float, count: int,
+                  arm_mm: float = DRONE_ARM_MM) -> FloatArray:
+    """Rotor hubs of an X frame: ``count`` arms evenly round the body, the first 45° left of the nose."""
+    angles = yaw_rad + math.pi / count + 2.0 * math.pi * np.arange(count) / count
+    hubs = np.zeros((count, 3))
+    hubs[:, 0] = position_mm[0] + arm_mm * np.cos(angles)
+    hubs[:, 1] = position_mm[1] + arm_mm * np.sin(angles)
+    hubs[:, 2] = position_mm[2]
+    return hubs
+
+
+class DroneScene(Scene):
+    """The drone's pose from the ``pose`` topic: body, heading, arms and rotor discs (each coloured by its
+    speed against the hover speed), and the flight path so far."""
+
+    kind = "drone"
+    topics = ("pose",)
+
+    def __init__(self, options: DroneOptions, trail: Trail | None = None) -> None:
+        self.rotors = len(options.rotor_axes)
+        self.hover_rad_s = options.hover_rotor_rad_s
+        self.position = np.zeros(3)
+        self.yaw_rad = 0.0
+        self.rotor_rad_s = [0.0] * self.rotors
+        self.trail = trail or Trail(step_mm=20.0)
+
+    def update(self, topic: str, sample: dict[str, Any]) -> None:
+        if topic != "pose" or sample.get("position_mm") is None:
+            return
+        self.position = np.array(sample["position_mm"], dtype=float)
+        self.yaw_rad = float(sample["yaw_rad"])
+        self.rotor_rad_s = [float(r) for r in sample["rotors_rad_s"]]
+        self.trail.add(self.position)
+
+    def primitives(self) -> list[Primitive]:
+        hubs = rotor_centers(self.position, self.yaw_rad, self.rotors)
+        nose = self.position + DRONE_ARM_MM * np.array([math.cos(self.yaw_rad), math.sin(self.yaw_rad), 0.0])
+        ring = np.linspace(0.0, 2.0 * math.pi, 17)
+        circle = np.stack([np.cos(ring), np.sin(ring), np.zeros_like(ring)], axis=1) * ROTOR_RADIUS_MM
+        speed = [tension_color(r, 0.0, 2.0 * self.hover_rad_s) for r in self.rotor_rad_s]
+        return [
+            {"kind": "spheres", "id": "body", "centers_mm": _mm([self.position]), "radius_mm": 60.0, "color": BODY},
+            {"kind": "segments", "id": "arms", "segments_mm": _mm([[self.position, h] for h in hubs]
+                                                                  + [[self.position, nose]]),
+             "colors": [GREY] * self.rotors + [EFFECTOR]},
+            {"kind": "strokes", "id": "rotors", "strokes_mm": [_mm(h + circle) for h in hubs], "colors": speed},
+            {"kind": "strokes", "id": "flight", "strokes_mm": [_mm(s) for s in self.trail.strokes if len(s) > 1],
+             "color": PATH},
+        ]
+
+    def extent_mm(self) -> tuple[list[float], list[float]]:
+        return [-3000.0, -3000.0, 0.0], [3000.0, 3000.0, 2500.0]
+
+
+class LidarScene(Scene):
+    """The lidar's newest beam per bin from the ``scan`` topic: the beams from the origin to what they hit (or
+    to their range), the hit cloud, and the head's present direction."""
+
+    kind = "lidar"
+    topics = ("scan",)
+
+    def __init__(self, options: LidarOptions) -> None:
+        self.origin = np.array(options.origin_mm, dtype=float)
+        self.range_mm = options.range_mm
+        self.hits = np.empty((0, 3))
+        self.head = self.origin + np.array([self.range_mm, 0.0, 0.0])
+
+    def update(self, topic: str, sample: dict[str, Any]) -> None:
+        if topic != "scan":
+            return
+        ranges = sample["ranges"]
+        angles = sample["angle_min"] + sample["angle_increment"] * np.arange(len(ranges))
+        directions = directions_in_plane(angles)
+        # A bin not cast yet this session has no range; a beam that hit nothing names object -1.
+        objects = sample.get("objects") or [-1] * len(ranges)
+        hit = np.array([r is not None and o >= 0 for r, o in zip(ranges, objects, strict=True)], dtype=bool)
+        seen = np.array([r if r is not None else 0.0 for r in ranges], dtype=float)
+        self.hits = self.origin + directions[hit] * seen[hit, None]
+        self.range_mm = float(sample["range_max"])
+        self.head = self.origin + directions_in_plane(np.array([sample["head_angle"]]))[0] * self.range_mm
+
+    def primitives(self) -> list[Primitive]:
+        beams = [[self.origin, p] for p in self.hits]
+        return [
+            {"kind": "spheres", "id": "lidar", "centers_mm": _mm([self.origin]), "radius_mm": 50.0, "color": BODY},
+            {"kind": "segments", "id": "beams", "segments_mm": _mm(beams), "colors": [BEAM] * len(beams)},
+            {"kind": "points", "id": "hits", "points_mm": _mm(self.hits), "size_mm": 40.0, "color": HIT},
+            {"kind": "segments", "id": "head", "segments_mm": _mm([[self.origin, self.head]]),
+             "colors": [EFFECTOR]},
+        ]
+
+    def extent_mm(self) -> tuple[list[float], list[float]]:
+        reach = min(self.range_mm, 6000.0)
+        return (self.origin - reach).tolist(), (self.origin + reach).tolist()
+
+
+def scene_for(settings: dict[str, Any]) -> Scene:
+    """The drawing of the machine the settings describe; a planner without geometry draws nothing."""
+    planner = settings.get("planner", {})
+    options = planner.get("options", {})
+    match planner.get("kind"):
+        case "gcode":
+            return PrinterScene(GcodeOptions.model_validate(options))
+        case "gait":
+            return SpiderScene(GaitOptions.model_validate(options))
+        case "drone":
+            return DroneScene(DroneOptions.model_validate(options))
+        case "lidar":
+            return LidarScene(LidarOptions.model_validate(options))
+    return Scene()
