@@ -148,10 +148,15 @@ class Upstream:
         while True:
             if self._dirty:
                 self._dirty = False
-                self.frame_no += 1
-                self.frame = _encode({"type": "frame", "frame": self.frame_no, "link": self.link,
-                                      "status": self.status, "primitives": self.scene.primitives()})
-                self._wake_all()
+                try:
+                    frame = _encode({"type": "frame", "frame": self.frame_no + 1, "link": self.link,
+                                     "status": self.status, "primitives": self.scene.primitives()})
+                except (ValueError, TypeError, KeyError, IndexError):
+                    log.exception("cannot build a frame of the %s scene", self.scene.kind)
+                else:
+                    self.frame_no += 1
+                    self.frame = frame
+                    self._wake_all()
             await asyncio.sleep(self.frame_period_s)
 
 

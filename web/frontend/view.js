@@ -24,15 +24,24 @@ export class View {
     this.element = element;
     new ResizeObserver(() => this.resize()).observe(element);
     this.resize();
-    const loop = () => { this.controls.update(); this.renderer.render(this.scene, this.camera); this.frames++; requestAnimationFrame(loop); };
-    requestAnimationFrame(loop);
+    // Rendered on demand (a new frame, a camera move, a resize), never in a free-running loop: software WebGL
+    // on the machine that runs tetherd must not take the CPU the motion loop needs.
+    this.queued = false;
+    this.controls.addEventListener("change", () => this.render());
     window.tether.view = this;
+  }
+
+  render() {
+    if (this.queued) return;
+    this.queued = true;
+    requestAnimationFrame(() => { this.queued = false; this.renderer.render(this.scene, this.camera); this.frames++; });
   }
 
   resize() {
     const w = this.element.clientWidth || 1, h = this.element.clientHeight || 1;
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h; this.camera.updateProjectionMatrix();
+    this.render();
   }
 
   setScene(message) {
@@ -49,6 +58,8 @@ export class View {
     this.controls.target.copy(centre);
     this.camera.position.set(centre.x + size * 1.1, centre.y - size * 1.5, centre.z + size * 0.8);
     this.camera.near = size / 1000; this.camera.far = size * 20; this.camera.updateProjectionMatrix();
+    this.controls.update();
+    this.render();
   }
 
   draw(primitives) {
@@ -60,6 +71,7 @@ export class View {
       if (object !== old) { if (old) this.scene.remove(old); this.scene.add(object); this.objects.set(p.id, object); }
     }
     for (const [id, o] of this.objects) if (!seen.has(id)) { this.scene.remove(o); this.objects.delete(id); }
+    this.render();
   }
 
   spheres(p, old) {
