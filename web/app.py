@@ -129,6 +129,8 @@ class Viewer:
     async def stream(self) -> None:
         up = self.upstream
         up.listen(self._wake.set)
+        self.sent_frame = max(up.frame_no - 1, 0)  # the frame in force is sent at once; earlier ones were never missed
+        self._wake.set()
         try:
             while not self.ws.closed:
                 await self._wake.wait()
@@ -137,10 +139,9 @@ class Viewer:
                     self._scene_sent = up.scene_message
                     await self._send(up.scene_message.decode())
                 number, frame = up.frame_no, up.frame
-                if number == self.sent_frame:
+                if number == 0 or number == self.sent_frame:  # none built yet, or sent already
                     continue
-                if self.sent_frame:
-                    self.skipped += max(number - self.sent_frame - 1, 0)
+                self.skipped += max(number - self.sent_frame - 1, 0)
                 self.sent_frame = number
                 head = f'{{"skipped":{self.skipped},'.encode()
                 await self._send((head + frame[1:]).decode())
@@ -167,6 +168,10 @@ class Viewer:
             return
         if isinstance(message, dict):
             await self._hello(str(message.get("token", "")))
+            return
+        if not self.upstream.link["up"]:
+            error = {"code": -32003, "message": f"tetherd is not connected: {self.upstream.link['reason']}"}
+            await self.send_json({"type": "reply", "id": message.id, "error": error})
             return
         why = permitted(self.upstream.access, self.level, message.method)
         if why is not None:

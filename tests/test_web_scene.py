@@ -1,0 +1,171 @@
+"""The scene model of tether-web: what the page draws, from the settings and telemetry samples."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.e2e_util import REPO
+from tether.daemon.settings import load_settings
+from tether.planners.gait.config import GaitOptions, build_chains
+from tether.planners.gait.fabrik import forward_kinematics
+from tether.planners.gcode.options import GcodeOptions
+from tether.planners.gcode.tension import TensionCheck
+from tether.web.scene import (
+    DRONE_ARM_MM,
+    GREY,
+    PrinterScene,
+    Scene,
+    SpiderScene,
+    Trail,
+    leg_joints,
+    rotor_centers,
+    scene_for,
+    tension_color,
+)
+
+
+def example(name: str) -> dict:  # type: ignore[type-arg]
+    return load_settings(REPO / "examples" / name).model_dump(mode="json")
+
+
+def by_id(scene: Scene) -> dict:  # type: ignore[type-arg]
+    return {p["id"]: p for p in scene.primitives()}
+
+
+SPIDER = GaitOptions.model_validate(example("spider.toml")["planner"]["options"])
+PRINTER = GcodeOptions.model_validate(example("printer9.toml")["planner"]["options"])
+joint_angles = st.lists(st.floats(-1.2, 1.2), min_size=3, max_size=3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(joint_angles, min_size=4, max_size=4))
+def test_leg_kinematics_agree_with_the_gait_planners_own(angles: list[list[float]]) -> None:
+    # The oracle: the planner's vectorised FK (basis stepping), against this module's joint-by-joint rotations.
+    theirs = forward_kinematics(build_chains(SPIDER), np.array(angles))
+    for i, leg in enumerate(SPIDER.legs):
+        np.testing.assert_allclose(leg_joints(SPIDER, leg, angles[i]), theirs[i], atol=1e-9)
+
+
+def test_the_spider_is_drawn_from_its_joint_setpoints() -> None:
+    scene = SpiderScene(SPIDER)
+    axes = SPIDER.axis_names()
+    before = by_id(scene)["feet"]["centers_mm"]
+    position = [0.3 if name.endswith("coxa") else 0.0 for name in axes]
+    scene.update("setpoints", {"axes": axes, "position": position, "velocity": [0.0] * len(axes)})
+    scene.update("feet", {"swinging": [True, False, False, False]})
+    drawn = by_id(scene)
+    assert drawn["feet"]["centers_mm"] != before
+    assert len(drawn["legs"]["segments_mm"]) == 4 * 3  # every bone of every leg
+    assert drawn["feet"]["colors"][0] != drawn["feet"]["colors"][1]  # the swinging foot reads differently
+    assert len(drawn["support"]["strokes_mm"][0]) == 4  # the three stance feet, closed
+    # A straight leg (every joint at 0) reaches out along its mount's heading by the sum of its bones.
+    leg1 = drawn["feet"]["centers_mm"][0]
+    mount = SPIDER.legs["leg1"]
+    reach = sum(j.bone_mm[0] for j in SPIDER.joints_of("leg1"))
+    heading = mount.mount_yaw_rad + 0.3
+    expected = [mount.mount_mm[0] + reach * math.cos(heading), mount.mount_mm[1] + reach * math.sin(heading), 0.0]
+    np.testing.assert_allclose(leg1, expected, atol=0.1)
+
+
+def test_cables_run_from_the_anchors_to_the_effector_coloured_by_tension() -> None:
+    scene = PrinterScene(PRINTER)
+    assert by_id(scene)["cables"]["colors"] == [GREY] * 9  # no tension data yet
+    check = TensionCheck(PRINTER.geometry(), PRINTER.tension())
+    point = np.array([100.0, -50.0, 800.0])
+    tensions = check.lightest(point).tensions_n.tolist()
+    scene.update("print", {"effector_mm": point.tolist(), "e_mm": 0.0, "tensions_n": tensions})
+    cables = by_id(scene)["cables"]
+    for (anchor, end), cable in zip(cables["segments_mm"], PRINTER.cables, strict=True):
+        assert anchor == pytest.approx(PRINTER.anchors_mm[cable], abs=0.05)  # sent to 0.1 mm
+        assert end == pytest.approx(point.tolist(), abs=0.05)
+    lo, hi = PRINTER.tension_min_n, PRINTER.tension_max_n
+    assert cables["colors"] == [tension_color(t, lo, hi) for t in tensions]
+    assert len(set(cables["colors"])) > 1
+
+
+def test_the_printed_path_is_drawn_only_where_filament_went_out() -> None:
+    scene = PrinterScene(PRINTER)
+    e = 0.0
+    for i, extruding in enumerate([False] * 3 + [True] * 5 + [False] * 3 + [True] * 4):
+        e += 0.1 if extruding else 0.0
+        scene.update("print", {"effector_mm": [10.0 * i, 0.0, 300.0], "e_mm": e})
+    strokes = by_id(scene)["path"]["strokes_mm"]
+    # Two beads: from where the effector was when the filament started to the last extruding sample.
+    assert [[p[0] for p in s] for s in strokes] == [[20.0 + 10 * k for k in range(6)],
+                                                    [100.0 + 10 * k for k in range(5)]]
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), st.booleans()), min_size=1, max_size=400),
+       st.integers(4, 60))
+def test_a_trail_stays_bounded_and_keeps_its_ends(moves: list[tuple[float, float, bool]], max_points: int) -> None:
+    trail = Trail(max_points=max_points, step_mm=1.0)
+    added: list[tuple[float, float, float]] = []
+    for x, y, lift in moves:
+        if lift:
+            trail.lift()
+        trail.add((x, y, 0.0))
+        added.append((x, y, 0.0))
+    assert trail.count == sum(map(len, trail.strokes)) <= max_points
+    assert all(p in added for s in trail.strokes for p in s)  # decimated, never invented
+    assert trail.strokes[-1][0] in added and trail.strokes[0]  # the newest stroke is kept
+    assert added[-1] == trail.strokes[-1][-1] or math.dist(added[-1], trail.strokes[-1][-1]) < trail.step_mm
+
+
+def test_tension_colours_run_from_blue_at_the_least_to_red_at_the_most() -> None:
+    assert tension_color(20.0, 20.0, 2000.0) == "#0000ff"
+    assert tension_color(2000.0, 20.0, 2000.0) == "#ff0000"
+    assert tension_color(1010.0, 20.0, 2000.0) == "#00ff00"
+    assert tension_color(-5.0, 20.0, 2000.0) == "#0000ff" and tension_color(1e6, 20.0, 2000.0) == "#ff0000"
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-700, 700), st.floats(-700, 700), st.floats(300, 3200))
+def test_display_tensions_hold_the_effector_within_the_bounds(x: float, y: float, z: float) -> None:
+    check = TensionCheck(PRINTER.geometry(), PRINTER.tension())
+    point = np.array([x, y, z])
+    shown = check.lightest(point)
+    assert shown.feasible == check.solve(point).feasible
+    if shown.feasible:
+        t = shown.tensions_n
+        assert np.all(t >= PRINTER.tension_min_n - 1e-6) and np.all(t <= PRINTER.tension_max_n + 1e-6)
+        force = PRINTER.geometry().directions(point).T @ t
+        np.testing.assert_allclose(force, [0.0, 0.0, PRINTER.effector_mass_kg * 9.80665], atol=1e-3)
+
+
+def test_drone_rotors_sit_round_the_body_at_the_arm_length() -> None:
+    hubs = rotor_centers([100.0, 200.0, 1500.0], 0.3, 4)
+    np.testing.assert_allclose(np.linalg.norm(hubs[:, :2] - [100.0, 200.0], axis=1), DRONE_ARM_MM)
+    np.testing.assert_allclose(hubs[:, 2], 1500.0)
+    scene = scene_for(example("drone.toml"))
+    scene.update("pose", {"position_mm": [0.0, 0.0, 500.0], "yaw_rad": 0.0, "rotors_rad_s": [600.0, 650.0, 600.0,
+                                                                                               550.0]})
+    rotors = by_id(scene)["rotors"]
+    assert len(rotors["strokes_mm"]) == 4 and len(set(rotors["colors"])) == 3
+
+
+def test_lidar_beams_end_where_they_hit() -> None:
+    scene = scene_for(example("lidar.toml"))
+    ranges = [1000.0, None, 7000.0, 2000.0]
+    scene.update("scan", {"ranges": ranges, "objects": [0, -1, -1, 1], "angle_min": 0.0,
+                          "angle_increment": math.pi / 2, "range_max": 7000.0, "head_angle": math.pi})
+    drawn = by_id(scene)
+    origin = np.array(example("lidar.toml")["planner"]["options"]["origin_mm"])
+    np.testing.assert_allclose(drawn["hits"]["points_mm"], origin + np.array([[1000.0, 0, 0], [0, -2000.0, 0]]),
+                               atol=0.05)
+    assert len(drawn["beams"]["segments_mm"]) == 2
+
+
+@pytest.mark.parametrize(("file", "kind"), [("printer9.toml", "printer"), ("spider.toml", "spider"),
+                                            ("drone.toml", "drone"), ("lidar.toml", "lidar"),
+                                            ("printer9-can.toml", "none")])
+def test_every_example_machine_gets_its_drawing(file: str, kind: str) -> None:
+    scene = scene_for(example(file))
+    assert scene.kind == kind
+    lo, hi = scene.extent_mm()
+    assert all(a < b for a, b in zip(lo, hi, strict=True))
