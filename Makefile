@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOCKET ?= $(CURDIR)/.demo/tether.sock
 
-.PHONY: demo demo-spider demo-lidar demo-drone test bench lint clean firmware-test firmware install fuzz check-units
+.PHONY: web demo demo-spider demo-lidar demo-drone test bench lint clean firmware-test firmware install fuzz check-units
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
@@ -14,27 +14,38 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test,dev,bench,plot,web,browser]'
 	touch $(STAMP)
 
-DEMO = $(BIN)/python examples/demo.py --socket $(SOCKET)
+DEMO = $(BIN)/python examples/demo.py --socket $(SOCKET) --web
 
-demo: $(STAMP)
+# three.js for tether-web's 3D view, from the npm registry at build time (the lockfile pins it); without npm the
+# page still serves its panel and says the 3D view needs this target.
+WEB_STAMP := web/frontend/node_modules/.package-lock.json
+$(WEB_STAMP): web/frontend/package.json web/frontend/package-lock.json
+	cd web/frontend && npm ci --no-audit --no-fund --loglevel=error
+web:
+	@if command -v npm >/dev/null; then $(MAKE) --no-print-directory $(WEB_STAMP); \
+	else echo "make web: npm is missing: tether-web serves the panel without the 3D view (install Node.js and npm)"; fi
+
+demo: $(STAMP) web
 	$(BIN)/python examples/vase.py .demo/vase.gcode
 	$(DEMO) --config examples/printer9.toml --program .demo/vase.gcode --speed 2
 
-demo-lidar: $(STAMP)
+demo-lidar: $(STAMP) web
 	$(DEMO) --config examples/lidar.toml --program examples/lidar-scan.toml --then "lidar plot $(CURDIR)/.demo/lidar-scan.png"
 
-demo-drone: $(STAMP)
+demo-drone: $(STAMP) web
 	$(DEMO) --config examples/drone.toml --program examples/drone-flight.toml
 
 # The simulated spider: stand up, walk forward, turn left, stop walking, then stop the job (feet settle to stand).
-demo-spider: $(STAMP)
-	$(BIN)/python examples/demo.py --config examples/spider.toml --socket $(SOCKET) \
+demo-spider: $(STAMP) web
+	$(BIN)/python examples/demo.py --config examples/spider.toml --socket $(SOCKET) --web \
 		--step "load examples/spider-live.toml" --step start --step "pose stand" --step "sleep 8" \
 		--step "walk forward --speed 20" --step "sleep 12" --step "call status" \
 		--step "walk turn-left --yaw-rate 0.1" --step "sleep 12" --step "walk stop" --step "sleep 6" \
 		--step stop --step "sleep 6" --step status
 
-test: $(STAMP) firmware-test
+test: $(STAMP) firmware-test web
+	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || [ -n "$$CHROMIUM" ] || \
+		echo "make test: no Chromium on this machine: the browser tests (tests/browser) will be SKIPPED"
 	$(BIN)/python -m pytest -q
 
 # The Arduino relay's portable C++ core, built and tested on the host against the shared vectors.
@@ -76,7 +87,7 @@ lint: $(STAMP)
 	MYPYPATH=$(TYPECHECK) $(BIN)/mypy $(MODULES)
 
 clean:
-	rm -rf $(VENV) build *.egg-info .demo .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) build *.egg-info .demo .pytest_cache .mypy_cache .ruff_cache web/frontend/node_modules
 
 # System files for the service (the Python package itself is installed with pip: BINDIR is where its tetherd is).
 # DESTDIR stages the files elsewhere (packaging, tests); an existing settings file is never overwritten.

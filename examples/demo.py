@@ -4,7 +4,8 @@ daemon cleanly. A G-code program is preflighted first (``tetherctl plan``), as a
 through the real loop, socket protocol and state machine.
 
 ``--step "ARGS"`` (repeated) runs those tetherctl commands instead, in order; ``--step "sleep S"`` waits (``make
-demo-spider`` drives the walking robot this way)."""
+demo-spider`` drives the walking robot this way). ``--web`` starts tether-web beside the daemon (read-only
+unless it can make a control token beside the socket) and prints the page's URL."""
 
 from __future__ import annotations
 
@@ -36,6 +37,24 @@ def wait_for_daemon(socket: str, daemon: subprocess.Popen[bytes], timeout_s: flo
     raise SystemExit(f"tetherd did not answer on {socket} within {timeout_s:g} s")
 
 
+def start_web(socket: str) -> subprocess.Popen[bytes]:
+    """tether-web for the demo's daemon, with a fresh control token beside the socket; prints the page's URL."""
+    folder = Path(socket).parent
+    url_file = folder / "web-url"
+    url_file.unlink(missing_ok=True)
+    with (folder / "tether-web.log").open("wb") as log:
+        web = subprocess.Popen([str(BIN / "tether-web"), "--socket", socket, "--port", "0", "--url-file",
+                                str(url_file), "--control-token-file", str(folder / "web-token"), "--make-token"],
+                               stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 15.0
+    while not (url_file.exists() and url_file.read_text().strip()):
+        if web.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit(f"tether-web did not start; see {folder / 'tether-web.log'}")
+        time.sleep(0.1)
+    print(f"\nlive 3D view and panel: {url_file.read_text().strip()}\n")
+    return web
+
+
 def allow_programs(config: Path, copy: Path, steps: list[list[str]]) -> Path:
     """A copy of the settings that lets ``load`` read the programs these steps load (tetherd reads programs only
     from the folders its settings allow; by default, the settings file's own)."""
@@ -56,6 +75,7 @@ def main() -> int:
     parser.add_argument("--speed", help="speed factor for the job (as M220); default: the program's own pace")
     parser.add_argument("--then", action="append", default=[], metavar="COMMAND",
                         help="a tetherctl command to run after the job, such as 'lidar plot scan.png' (repeatable)")
+    parser.add_argument("--web", action="store_true", help="serve the live 3D view and panel (tether-web) too")
     args = parser.parse_args()
     if args.step:
         steps = [shlex.split(step) for step in args.step]
@@ -75,8 +95,11 @@ def main() -> int:
         env = {**os.environ, "STATE_DIRECTORY": os.path.dirname(os.path.abspath(args.socket))}
         daemon = subprocess.Popen([str(BIN / "tetherd"), "--sim", "--config", str(config), "--socket", args.socket],
                                   stdout=log, stderr=subprocess.STDOUT, env=env)
+    web: subprocess.Popen[bytes] | None = None
     try:
         wait_for_daemon(args.socket, daemon)
+        if args.web:
+            web = start_web(args.socket)
         result = 0
         for step in steps:
             if step[0] == "sleep":
@@ -88,7 +111,12 @@ def main() -> int:
             if result != 0:
                 print(f"tetherctl {step[0]} failed with exit code {result}")
                 break
+        if web is not None and sys.stdin.isatty():
+            input("\nthe page stays live: press Enter to stop the demo ")
     finally:
+        if web is not None:
+            web.terminate()
+            web.wait(timeout=10)
         daemon.send_signal(signal.SIGTERM)
         stopped = daemon.wait(timeout=30)
     print(f"\ntetherd stopped (exit code {stopped})")

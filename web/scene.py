@@ -63,8 +63,9 @@ class Trail:
     """A bounded, decimated record of a moving point, as strokes (the pen lifts between them).
 
     A point closer than ``step_mm`` to the last one kept is skipped. When more than ``max_points`` are kept,
-    every stroke is thinned to every second point (its ends kept) and ``step_mm`` doubles, so an old part of the
-    path gets coarser and memory stays bounded however long the job runs.
+    every stroke is thinned to every second point (its ends kept), the oldest strokes go if that is not enough,
+    and ``step_mm`` doubles, so an old part of the path gets coarser and memory stays bounded however long the
+    job runs.
     """
 
     def __init__(self, max_points: int = 3000, step_mm: float = 0.5) -> None:
@@ -104,6 +105,9 @@ class Trail:
         # Strokes of one point are dots nobody sees at this scale; the newest is kept (the pen may be on it).
         self.strokes = [s for s in thinned[:-1] if len(s) > 1] + thinned[-1:]
         self.count = sum(map(len, self.strokes))
+        # Many short strokes thin no further: the oldest go.
+        while self.count > self.max_points and len(self.strokes) > 1:
+            self.count -= len(self.strokes.pop(0))
         self.step_mm *= 2.0
 
     def clear(self) -> None:
@@ -254,7 +258,11 @@ class SpiderScene(Scene):
         ]
 
     def extent_mm(self) -> tuple[list[float], list[float]]:
-        return [-250.0, -250.0, -150.0], [250.0, 250.0, 100.0]
+        """The body frame around the legs' reach, its floor the ground under the standing pose."""
+        reach = max(float(np.linalg.norm(self.options.legs[leg].mount_mm))
+                    + sum(float(np.linalg.norm(j.bone_mm)) for j in self.options.joints_of(leg)) for leg in self.legs)
+        ground = -self.options.poses["stand"].height_mm
+        return [-reach, -reach, ground], [reach, reach, ground + reach]
 
 
 def rotor_centers(position_mm: FloatArray | Sequence[float], yaw_rad: float, count: int,

@@ -22,6 +22,7 @@ def test_walk_buttons_walk_the_spider_and_the_legs_move(page: Any, machine: tupl
     rpc_sync(daemon.socket_path, "load", {"path": str(REPO / "examples" / "spider-live.toml")}, timeout=20.0)
     page.click("button[data-event=start]")
     wait_state(daemon, "running")
+    until(lambda: status(daemon)["planner"].get("live"), "the live job to begin")
     # Stand up through the page's own call (the panel has no pose buttons; the bridge forwards any method).
     assert page.evaluate("window.tether.call('pose', {name: 'stand'}).then((r) => r.name)") == "stand"
     until(lambda: status(daemon)["planner"].get("pose") == "stand", "the stand pose")

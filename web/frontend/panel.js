@@ -40,6 +40,7 @@ function renderStatus(s) {
   text("faults", faults.length ? faults.join("; ") : "none");
   const trims = (s.planner && s.planner.trims_mm) || {};
   const table = $("trims");
+  $("trims-title").hidden = Object.keys(trims).length === 0;
   for (const [cable, mm] of Object.entries(trims)) {
     let cell = document.getElementById(`trim-${cable}`);
     if (!cell) {
