@@ -76,6 +76,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.gcode
 	$(BIN)/python -m bench.ik
 	$(BIN)/python -m bench.planners
+	$(BIN)/python -m bench.web
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 TYPECHECK := build/typecheck

@@ -218,3 +218,19 @@ def test_a_slow_browser_gets_the_newest_frame_and_delays_no_one() -> None:
         await asyncio.gather(*tasks, return_exceptions=True)
 
     run(scenario())
+
+
+def test_a_reload_that_changes_the_machine_changes_the_drawing(tetherd: StartDaemon) -> None:
+    daemon = tetherd(config=PRINTER9)
+
+    async def scenario() -> None:
+        async with socket_to(daemon.socket_path) as ws:
+            assert (await receive(ws, "scene"))["kind"] == "printer"
+            daemon.write_settings((PRINTER9.parent / "spider.toml").read_text(encoding="utf-8"))
+            assert "error" not in rpc_sync(daemon.socket_path, "reload", timeout=20.0)
+            scene = await receive(ws, "scene", timeout=20.0)
+            assert scene["kind"] == "spider" and scene["machine"] == "spider"
+            frame = await receive(ws, "frame", where=lambda m: m["status"]["machine"] == "spider")
+            assert {p["id"] for p in frame["primitives"]} >= {"legs", "feet"} and frame["link"]["up"]
+
+    run(scenario(), timeout=60.0)

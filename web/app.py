@@ -89,16 +89,20 @@ def parse_message(text: str) -> Request | dict[str, Any]:
     return Request(request_id, method, params)
 
 
-def permitted(access: dict[str, str], level: str, method: str) -> str | None:
-    """Why a viewer at ``level`` may not call ``method`` (None when it may)."""
+UNKNOWN_METHOD, FORBIDDEN = -32601, -32005
+
+
+def refusal(access: dict[str, str], level: str, method: str) -> tuple[int, str] | None:
+    """The error (code, message) for a viewer at ``level`` calling ``method``; None when it may."""
     if method in BRIDGE_ONLY:
-        return f"{method}: tether-web holds the subscription and streams its frames; a page cannot subscribe"
+        return FORBIDDEN, f"{method}: tether-web holds the subscription and streams its frames; a page cannot " \
+                          "subscribe"
     needs = access.get(method)
     if needs is None:
-        return f"no method {method!r} on this tetherd (methods: {', '.join(sorted(access))})"
+        return UNKNOWN_METHOD, f"no method {method!r} on this tetherd (methods: {', '.join(sorted(access))})"
     if needs == "control" and level != "control":
-        return f"{method} needs control; this page is read-only (tether-web gives control to a page that " \
-               "presents the token of --control-token-file)"
+        return FORBIDDEN, f"{method} needs control; this page is read-only (tether-web gives control to a page " \
+                          "that presents the token of --control-token-file)"
     return None
 
 
@@ -173,9 +177,9 @@ class Viewer:
             error = {"code": -32003, "message": f"tetherd is not connected: {self.upstream.link['reason']}"}
             await self.send_json({"type": "reply", "id": message.id, "error": error})
             return
-        why = permitted(self.upstream.access, self.level, message.method)
-        if why is not None:
-            code = -32601 if "no method" in why else -32005
+        refused = refusal(self.upstream.access, self.level, message.method)
+        if refused is not None:
+            code, why = refused
             await self.send_json({"type": "reply", "id": message.id, "error": {"code": code, "message": why}})
             return
         try:

@@ -15,7 +15,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-from tether.protocol.client import Client, ConnectError, ConnectionLost, ProtocolError
+from tether.protocol.client import Client, ConnectError, ConnectionLost, ProtocolError, Subscription
 from tether.protocol.errors import RpcError
 from tether.web.scene import Scene, scene_for
 
@@ -98,22 +98,26 @@ class Upstream:
         self.client = client = await Client.connect(self.socket_path)
         schema = await client.call("schema")
         self.access = {name: spec["access"] for name, spec in schema["methods"].items()}
-        await self._load_scene(client)
-        topics = ["status", *self.scene.topics]
-        try:
-            subscription = await client.subscribe(topics, rate_hz=1.0 / self.frame_period_s)
-        except RpcError as exc:
-            log.warning("tetherd refused the scene's topics (%s); following status only", exc.message)
-            subscription = await client.subscribe(["status"], rate_hz=1.0 / self.frame_period_s)
-        self._set_link(True, None)
-        log.info("following tetherd at %s (%s)", self.socket_path, ", ".join(subscription.topics))
+        while True:  # once per settings load: a reload may change the machine, so the scene and its topics
+            await self._load_scene(client)
+            topics = ["status", *self.scene.topics]
+            try:
+                subscription = await client.subscribe(topics, rate_hz=1.0 / self.frame_period_s)
+            except RpcError as exc:
+                log.warning("tetherd refused the scene's topics (%s); following status only", exc.message)
+                subscription = await client.subscribe(["status"], rate_hz=1.0 / self.frame_period_s)
+            self._set_link(True, None)
+            log.info("following tetherd at %s (%s)", self.socket_path, ", ".join(subscription.topics))
+            async with subscription:
+                await self._take(subscription)
+
+    async def _take(self, subscription: Subscription) -> None:
+        """Samples into the scene until the settings change (return) or the link drops (raise)."""
         async for note in subscription:
             if note.topic == "status":
                 self.status = note.sample
-                loaded_at = (note.sample.get("settings") or {}).get("loaded_at")
-                if loaded_at != self._loaded_at:
-                    await self._load_scene(client)  # a reload may have changed the machine
-                    break
+                if (note.sample.get("settings") or {}).get("loaded_at") != self._loaded_at:
+                    return
             else:
                 self.scene.update(note.topic, note.sample)
             self._dirty = True
