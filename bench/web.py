@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import aiohttp
@@ -26,6 +27,7 @@ import aiohttp
 from tether.daemon.settings import load_settings
 from tether.protocol.client import Client
 from tether.web.scene import scene_for
+from tether.web.upstream import FULL_EVERY
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,28 +82,32 @@ async def through_web(url: str, count: int, seconds: float) -> tuple[int, int]:
     return frames, skipped
 
 
-def frame_cost(rounds: int = 2000) -> tuple[float, float]:
-    """(µs to build and encode a printer frame, µs to encode the status alone)."""
+def frame_cost(rounds: int = 500) -> tuple[float, float, float]:
+    """µs to build and encode a full printer frame, one without the slow primitives, and the status alone."""
     scene = scene_for(load_settings(ROOT / "examples" / "printer9.toml").model_dump(mode="json"))
     for i in range(3000):  # a trail well filled
         scene.update("print", {"effector_mm": [100.0 * (i % 50) / 50, 0.3 * i, 300.0 + i * 0.01], "e_mm": i * 0.1,
                                "tensions_n": [20.0 + i % 9] * 9})
     status = {"state": "running", "loop": {f"k{i}": 1.5 for i in range(12)},
               "axes": [{"name": f"cable{i}", "setpoint": 1800.0, "velocity": 1.0} for i in range(10)]}
-    start = time.perf_counter()
-    for _ in range(rounds):
-        json.dumps({"type": "frame", "status": status, "primitives": scene.primitives()}, separators=(",", ":"))
-    frame = (time.perf_counter() - start) / rounds * 1e6
-    start = time.perf_counter()
-    for _ in range(rounds):
-        json.dumps(status, separators=(",", ":"))
-    return frame, (time.perf_counter() - start) / rounds * 1e6
+    def timed(build: Callable[[], object]) -> float:
+        start = time.perf_counter()
+        for _ in range(rounds):
+            json.dumps(build(), separators=(",", ":"))
+        return (time.perf_counter() - start) / rounds * 1e6
+
+    full = timed(lambda: {"type": "frame", "status": status, "primitives": scene.primitives()})
+    light = timed(lambda: {"type": "frame", "status": status,
+                           "primitives": [p for p in scene.primitives() if p["id"] not in scene.slow]})
+    return full, light, timed(lambda: status)
 
 
 async def main(viewers: int, seconds: float) -> None:
     folder = Path(tempfile.mkdtemp(prefix="tw", dir="/tmp"))
     settings = folder / "printer.toml"
-    settings.write_text((ROOT / "examples/printer9.toml").read_text() + f'\n[server]\nprogram_dirs = ["{folder}"]\n')
+    # No spin before each deadline: the loop's polling would otherwise fill the CPU figure whatever the clients do.
+    text = (ROOT / "examples/printer9.toml").read_text().replace("rate_hz = 250", "rate_hz = 250\nspin_us = 0")
+    settings.write_text(text + f'\n[server]\nprogram_dirs = ["{folder}"]\n')
     path = str(folder / "t.sock")
     daemon = subprocess.Popen([sys.executable, "-m", "tether.daemon.main", "--sim", "--config", str(settings),
                                "--socket", path], stderr=subprocess.DEVNULL, env={**os.environ,
@@ -124,7 +130,7 @@ async def main(viewers: int, seconds: float) -> None:
             await asyncio.sleep(0.1)
         url = (folder / "url").read_text().strip()
         print(f"{'attached':<28}{'overruns':>9}{'tetherd cpu':>13}{'received/s':>12}   (printer9 vase, 250 Hz, "
-              f"{seconds:g} s each)")
+              f"no spin, {seconds:g} s each)")
         rows: dict[str, float] = {}
         for name in ("nothing (tether-web idle)", f"{viewers} direct subscribers", f"tether-web, {viewers} pages"):
             before_cpu, before_over, t0 = cpu_s(daemon.pid), await loop_overruns(probe), time.monotonic()
@@ -142,9 +148,7 @@ async def main(viewers: int, seconds: float) -> None:
             print(f"{name:<28}{await loop_overruns(probe) - before_over:>9}{cpu:>12.0%}{received / wall:>12.0f}"
                   f"{extra}")
         names = list(rows)
-        print(f"{'':<28}tetherd cpu: tether-web / direct = "
-              f"{(rows[names[2]] - rows[names[0]]) / max(rows[names[1]] - rows[names[0]], 1e-9):.2f}x "
-              "(each over the idle phase)")
+        print(f"{'':<28}tetherd cpu: tether-web / direct = {rows[names[2]] / rows[names[1]]:.2f}x")
         await probe.close()
     finally:
         if web is not None:
@@ -152,9 +156,11 @@ async def main(viewers: int, seconds: float) -> None:
             web.wait()
         daemon.terminate()
         daemon.wait()
-    frame, status = frame_cost()
-    print(f"one printer frame (3,000-point path, status, encoded): {frame:.0f} us; status alone {status:.0f} us "
-          f"({frame / status:.1f}x); at 30 frames/s: {frame * 30 / 1e4:.1f}% of a core, in tether-web")
+    full, light, status = frame_cost()
+    mix = (full + (FULL_EVERY - 1) * light) / FULL_EVERY
+    print(f"printer frame, encoded: full (3,000-point path) {full:.0f} us, without the path {light:.0f} us, status "
+          f"alone {status:.0f} us; one full in {FULL_EVERY} at 30 frames/s: {mix * 30 / 1e4:.1f}% of a core, "
+          "in tether-web")
 
 
 if __name__ == "__main__":

@@ -70,9 +70,12 @@ def test_a_read_only_page_queries_but_cannot_control(tetherd: StartDaemon) -> No
             assert access["level"] == "read" and "token" in access["reason"]
             scene = await receive(ws, "scene")
             assert scene["kind"] == "printer" and scene["machine"] == "printer9"
-            frame = await receive(ws, "frame", where=lambda m: m["link"]["up"])
+            frame = await receive(ws, "frame", where=lambda m: m["link"]["up"] and m["full"])
             assert frame["status"]["state"] == "idle"
             assert {p["id"] for p in frame["primitives"]} == {"anchors", "cables", "effector", "path"}
+            # The frames between full ones leave out the slow primitives (the path so far) and keep the rest.
+            frame = await receive(ws, "frame", where=lambda m: not m["full"])
+            assert {p["id"] for p in frame["primitives"]} == {"cables", "effector"}
             assert (await call(ws, 1, "status"))["result"]["machine"] == "printer9"
             refused = await call(ws, 2, "estop")
             assert refused["error"]["code"] == -32005 and "read-only" in refused["error"]["message"]

@@ -110,7 +110,7 @@ def test_a_trail_stays_bounded_and_keeps_its_ends(moves: list[tuple[float, float
         if lift:
             trail.lift()
         trail.add((x, y, 0.0))
-        added.append((x, y, 0.0))
+        added.append((round(x, 1), round(y, 1), 0.0))  # kept as sent, to 0.1 mm
     assert trail.count == sum(map(len, trail.strokes)) <= max_points
     assert all(p in added for s in trail.strokes for p in s)  # decimated, never invented
     assert trail.strokes[-1][0] in added and trail.strokes[0]  # the newest stroke is kept

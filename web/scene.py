@@ -81,7 +81,8 @@ class Trail:
         self.down = False
 
     def add(self, point: FloatArray | Sequence[float]) -> None:
-        p = (float(point[0]), float(point[1]), float(point[2]))
+        # Kept as sent (rounded), so a frame serialises the strokes as they are, with no conversion.
+        p = (round(float(point[0]), DECIMALS), round(float(point[1]), DECIMALS), round(float(point[2]), DECIMALS))
         if not self.down:
             self.strokes.append([p])
             self.down = True
@@ -110,10 +111,9 @@ class Trail:
             self.count -= len(self.strokes.pop(0))
         self.step_mm *= 2.0
 
-    def clear(self) -> None:
-        self.strokes = []
-        self.count = 0
-        self.down = False
+    def drawn(self) -> list[list[tuple[float, float, float]]]:
+        """The strokes that have a length (a JSON encoder writes the point tuples as arrays)."""
+        return [s for s in self.strokes if len(s) > 1]
 
 
 class Scene:
@@ -121,6 +121,8 @@ class Scene:
 
     kind = "none"
     topics: tuple[str, ...] = ()
+    #: Primitives that change slowly or are large (a path of thousands of points): a frame may leave them out.
+    slow: frozenset[str] = frozenset()
 
     def update(self, topic: str, sample: dict[str, Any]) -> None:
         """Take one sample of a topic this scene follows (others are ignored)."""
@@ -140,6 +142,7 @@ class PrinterScene(Scene):
 
     kind = "printer"
     topics = ("print",)
+    slow = frozenset({"anchors", "path"})
 
     def __init__(self, options: GcodeOptions, trail: Trail | None = None) -> None:
         self.cables = options.cables
@@ -182,8 +185,7 @@ class PrinterScene(Scene):
              "colors": self.cable_colors()},
             {"kind": "spheres", "id": "effector", "centers_mm": _mm([self.effector]), "radius_mm": 35.0,
              "color": EFFECTOR},
-            {"kind": "strokes", "id": "path", "strokes_mm": [_mm(s) for s in self.trail.strokes if len(s) > 1],
-             "color": PATH},
+            {"kind": "strokes", "id": "path", "strokes_mm": self.trail.drawn(), "color": PATH},
         ]
 
     def extent_mm(self) -> tuple[list[float], list[float]]:
@@ -282,6 +284,7 @@ class DroneScene(Scene):
 
     kind = "drone"
     topics = ("pose",)
+    slow = frozenset({"flight"})
 
     def __init__(self, options: DroneOptions, trail: Trail | None = None) -> None:
         self.rotors = len(options.rotor_axes)
@@ -311,8 +314,7 @@ class DroneScene(Scene):
                                                                   + [[self.position, nose]]),
              "colors": [GREY] * self.rotors + [EFFECTOR]},
             {"kind": "strokes", "id": "rotors", "strokes_mm": [_mm(h + circle) for h in hubs], "colors": speed},
-            {"kind": "strokes", "id": "flight", "strokes_mm": [_mm(s) for s in self.trail.strokes if len(s) > 1],
-             "color": PATH},
+            {"kind": "strokes", "id": "flight", "strokes_mm": self.trail.drawn(), "color": PATH},
         ]
 
     def extent_mm(self) -> tuple[list[float], list[float]]:

@@ -25,6 +25,9 @@ log = logging.getLogger(__name__)
 FRAME_HZ = 30.0
 #: How long to wait between attempts to reach tetherd.
 RETRY_S = 1.0
+#: Every this many frames carries the scene's slow primitives (the path so far); the others leave them out, so
+#: a long path costs its encoding and its bytes a few times a second, not thirty.
+FULL_EVERY = 10
 #: A call from a browser that tetherd has not answered in this time gets an error.
 CALL_TIMEOUT_S = 10.0
 #: Subscriptions the bridge itself holds: a browser may not open its own (their notifications have nowhere to go).
@@ -152,13 +155,17 @@ class Upstream:
         while True:
             if self._dirty:
                 self._dirty = False
+                number = self.frame_no + 1
                 try:
-                    frame = _encode({"type": "frame", "frame": self.frame_no + 1, "link": self.link,
-                                     "status": self.status, "primitives": self.scene.primitives()})
+                    primitives = self.scene.primitives()
+                    if number % FULL_EVERY:
+                        primitives = [p for p in primitives if p["id"] not in self.scene.slow]
+                    frame = _encode({"type": "frame", "frame": number, "link": self.link, "status": self.status,
+                                     "primitives": primitives, "full": not number % FULL_EVERY})
                 except (ValueError, TypeError, KeyError, IndexError):
                     log.exception("cannot build a frame of the %s scene", self.scene.kind)
                 else:
-                    self.frame_no += 1
+                    self.frame_no = number
                     self.frame = frame
                     self._wake_all()
             await asyncio.sleep(self.frame_period_s)

@@ -63,14 +63,12 @@ export class View {
   }
 
   draw(primitives) {
-    const seen = new Set();
+    // A frame may leave out the slow primitives (the path drawn so far): what it does not name stays as it was.
     for (const p of primitives) {
-      seen.add(p.id);
       const old = this.objects.get(p.id);
       const object = this[p.kind](p, old);
       if (object !== old) { if (old) this.scene.remove(old); this.scene.add(object); this.objects.set(p.id, object); }
     }
-    for (const [id, o] of this.objects) if (!seen.has(id)) { this.scene.remove(o); this.objects.delete(id); }
     this.render();
   }
 
