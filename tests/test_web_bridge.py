@@ -237,3 +237,28 @@ def test_a_reload_that_changes_the_machine_changes_the_drawing(tetherd: StartDae
             assert {p["id"] for p in frame["primitives"]} >= {"legs", "feet"} and frame["link"]["up"]
 
     run(scenario(), timeout=60.0)
+
+
+def test_without_three_the_page_still_serves_its_panel_and_says_what_is_missing(tetherd: StartDaemon,
+                                                                               tmp_path: Any) -> None:
+    daemon = tetherd(config=PRINTER9)
+
+    async def scenario() -> None:
+        config = WebConfig("127.0.0.1", three=tmp_path / "no-npm-here")
+        server = TestServer(make_app(Upstream(daemon.socket_path), config), host="127.0.0.1")
+        await server.start_server()
+        config.port = server.port or 0
+        try:
+            async with aiohttp.ClientSession() as session:
+                async with session.get(server.make_url("/panel.js")) as reply:
+                    assert reply.status == 200
+                async with session.get(server.make_url("/three/build/three.module.js")) as reply:
+                    assert reply.status == 404 and "make web" in await reply.text()
+                async with session.ws_connect(server.make_url("/ws"), headers=origin(server)) as ws:
+                    await ws.send_json({"type": "hello"})
+                    assert (await receive(ws, "access"))["three"] is False
+                    assert (await receive(ws, "frame", where=lambda m: m["link"]["up"]))["status"]["state"] == "idle"
+        finally:
+            await server.close()
+
+    run(scenario())

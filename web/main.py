@@ -15,10 +15,7 @@ import signal
 import sys
 from pathlib import Path
 
-from aiohttp import web
-
 from tether.protocol.client import default_socket_path
-from tether.web.app import WebConfig, make_app
 from tether.web.upstream import FRAME_HZ, Upstream
 
 log = logging.getLogger("tether.web")
@@ -66,6 +63,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 async def serve(args: argparse.Namespace, token: str | None) -> None:
+    from aiohttp import web  # the `web` extra; main() has checked it is there
+
+    from tether.web.app import WebConfig, make_app
+
     upstream = Upstream(args.socket or default_socket_path(), args.fps)
     config = WebConfig(args.host, token, frozenset(args.allow_origin))
     runner = web.AppRunner(make_app(upstream, config), access_log=None)
@@ -93,6 +94,12 @@ async def serve(args: argparse.Namespace, token: str | None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    try:
+        import aiohttp  # noqa: F401
+    except ImportError:
+        print("tether-web needs aiohttp: install tether with its web extra (pip install 'tether[web]')",
+              file=sys.stderr)
+        return 2
     logging.basicConfig(level=args.log_level.upper(), format="tether-web %(levelname)s %(name)s: %(message)s")
     token = None
     if args.control_token_file is not None:
