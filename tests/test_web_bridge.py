@@ -262,3 +262,24 @@ def test_without_three_the_page_still_serves_its_panel_and_says_what_is_missing(
             await server.close()
 
     run(scenario())
+
+
+@pytest.mark.parametrize(("settings", "program", "drawn"), [
+    ("lidar.toml", "lidar-scan.toml", lambda p: len(p["hits"]["points_mm"]) > 10),
+    ("drone.toml", "drone-flight.toml", lambda p: p["body"]["centers_mm"][0][2] > 50.0),
+])
+def test_the_lidar_and_the_drone_are_drawn_from_their_topics(tetherd: StartDaemon, settings: str, program: str,
+                                                             drawn: Any) -> None:
+    examples = PRINTER9.parent
+    text = (examples / settings).read_text(encoding="utf-8").replace('"examples/', f'"{examples}/')  # meshes
+    daemon = tetherd(config_text=allowing_programs(text, examples))
+
+    async def scenario() -> None:
+        async with socket_to(daemon.socket_path) as ws:
+            await ws.send_json({"type": "hello", "token": TOKEN})
+            await receive(ws, "frame", where=lambda m: m["link"]["up"])
+            assert "error" not in await call(ws, 1, "load", path=str(examples / program))
+            assert (await call(ws, 2, "start"))["result"]["state"] == "running"
+            await receive(ws, "frame", where=lambda m: drawn({p["id"]: p for p in m["primitives"]}), timeout=20.0)
+
+    run(scenario(), timeout=60.0)

@@ -169,3 +169,9 @@ def test_every_example_machine_gets_its_drawing(file: str, kind: str) -> None:
     assert scene.kind == kind
     lo, hi = scene.extent_mm()
     assert all(a < b for a, b in zip(lo, hi, strict=True))
+
+
+def test_the_lidar_is_drawn_whatever_its_mesh_paths_are_relative_to() -> None:
+    settings = example("lidar.toml")
+    settings["planner"]["options"]["scene"] = [{"kind": "mesh", "path": "only/tetherd/knows/where.stl"}]
+    assert scene_for(settings).kind == "lidar"

@@ -328,9 +328,9 @@ class LidarScene(Scene):
     kind = "lidar"
     topics = ("scan",)
 
-    def __init__(self, options: LidarOptions) -> None:
-        self.origin = np.array(options.origin_mm, dtype=float)
-        self.range_mm = options.range_mm
+    def __init__(self, origin_mm: Sequence[float], range_mm: float) -> None:
+        self.origin = np.array(origin_mm, dtype=float)
+        self.range_mm = range_mm
         self.hits = np.empty((0, 3))
         self.head = self.origin + np.array([self.range_mm, 0.0, 0.0])
 
@@ -375,5 +375,9 @@ def scene_for(settings: dict[str, Any]) -> Scene:
         case "drone":
             return DroneScene(DroneOptions.model_validate(options))
         case "lidar":
-            return LidarScene(LidarOptions.model_validate(options))
+            # Only the origin and the range: validating the whole options would read the scene's mesh files,
+            # whose relative paths are tetherd's, not this process's.
+            fields = LidarOptions.model_fields
+            return LidarScene(options.get("origin_mm", fields["origin_mm"].default),
+                              float(options.get("range_mm", fields["range_mm"].default)))
     return Scene()
