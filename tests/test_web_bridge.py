@@ -160,6 +160,9 @@ def test_a_foreign_origin_or_host_is_refused(tetherd: StartDaemon) -> None:
                 assert reply.status == 200 and "importmap" in await reply.text()
             async with session.get(server.make_url("/three/../../pyproject.toml")) as reply:
                 assert reply.status == 404
+        # Served on all addresses and reached by name, the operator names the origin; it then counts as this server.
+        config = WebConfig("0.0.0.0", extra_origins=frozenset({"http://printer.local:8765"}))
+        assert config.hosts() >= {"printer.local:8765"} and "http://printer.local:8765" in config.origins()
 
     run(scenario())
 

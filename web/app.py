@@ -46,8 +46,10 @@ class WebConfig:
     viewers: set[Viewer] = field(default_factory=set)
 
     def hosts(self) -> set[str]:
+        """Host headers this server answers: its own address (every loopback name when bound to loopback) and
+        those of the extra origins (``--allow-origin http://printer.local:8765`` for a page reached by name)."""
         names = set(LOOPBACK) if self.host in LOOPBACK else {self.host}
-        return {f"{name}:{self.port}" for name in names}
+        return {f"{name}:{self.port}" for name in names} | {o.split("://", 1)[-1] for o in self.extra_origins}
 
     def origins(self) -> set[str]:
         return {f"http://{host}" for host in self.hosts()} | set(self.extra_origins)
