@@ -15,7 +15,7 @@ import signal
 import sys
 from pathlib import Path
 
-from tether.protocol.client import default_socket_path
+from tether.protocol.client import client_socket_path
 from tether.web.upstream import FRAME_HZ, Upstream
 
 log = logging.getLogger("tether.web")
@@ -67,7 +67,7 @@ async def serve(args: argparse.Namespace, token: str | None) -> None:
 
     from tether.web.app import WebConfig, make_app
 
-    upstream = Upstream(args.socket or default_socket_path(), args.fps)
+    upstream = Upstream(args.socket or client_socket_path(), args.fps)
     config = WebConfig(args.host, token, frozenset(args.allow_origin))
     runner = web.AppRunner(make_app(upstream, config), access_log=None)
     await runner.setup()
