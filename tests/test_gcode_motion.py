@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from tether.planners.gcode.motion import MachineLimits, Segments, distance_at, junction_caps, plan, unit_vectors
@@ -71,6 +71,8 @@ point_lists = st.lists(st.tuples(st.floats(-200, 200), st.floats(-200, 200), st.
 
 @settings(max_examples=150, deadline=None)
 @given(point_lists, st.floats(1.0, 250.0), st.floats(0.0, 400.0), st.floats(0.2, 3.0), st.booleans())
+# Found by hypothesis: braking from 260 mm/s takes the whole segment, and rounding left a speed at its end.
+@example([(0.0, 0.0, 0.0), (0.0, 1.0, 33.75)], 1.0, 260.0, 1.0, False)
 def test_profiles_keep_caps_accelerations_and_junctions(points: list[tuple[float, float, float]], feed: float,
                                                         v0: float, factor: float, stop: bool) -> None:
     xyz = np.array(points)

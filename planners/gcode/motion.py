@@ -155,7 +155,9 @@ def plan(seg: Segments, v0: float, *, speed_factor: float = 1.0, stop: bool = Fa
     backward[0] = v02
     forward = np.minimum.accumulate(backward - c) + c
     forward = np.maximum(forward, v02 - c)
-    forward = np.maximum(forward, 0.0)
+    # Clipped at 0, and so is what is left of v0² - C_i by rounding when a stop takes exactly the whole path (a
+    # few ulps of v0²: a speed of micrometres a second that would keep the job from ever ending at rest).
+    forward = np.where(forward > 1e-12 * (v02 + c), forward, 0.0)
     ve2, vx2 = forward[:-1], forward[1:]
     ve, vx = np.sqrt(ve2), np.sqrt(vx2)
     a = seg.accel
