@@ -94,6 +94,18 @@ async def record_until_killed(daemon: Daemon, kill_after_s: float | None, sample
             await asyncio.wait_for(task, 5 if kill_after_s is not None else 0.5)
 
 
+async def kill_mid_job(daemon: Daemon, load: dict[str, str], progress: float) -> None:
+    """Load and start a job, then SIGKILL tetherd once the job is ``progress`` of the way."""
+    async with await Client.connect(daemon.socket_path) as client:
+        await client.call("load", load)
+        await client.call("start")
+        await until(lambda: status(client), lambda s: s["job"]["progress"] > progress, timeout=20,
+                    what=f"the job to get {progress:.0%} of the way")
+    daemon.proc.send_signal(signal.SIGKILL)
+    daemon.exit_expected = True
+    daemon.proc.wait(10)
+
+
 def test_kill_restart_resume_covers_the_path_once(tetherd: StartDaemon, tmp_path: Path) -> None:
     program, path = spiral()
     gcode = tmp_path / "spiral.gcode"
@@ -156,16 +168,6 @@ def test_an_inline_program_is_kept_with_the_journal_and_resumes(tetherd: StartDa
     kept = tmp_path / "journal.program"
     resumed: list[np.ndarray] = []
 
-    async def crash(daemon: Daemon) -> None:
-        async with await Client.connect(daemon.socket_path) as client:
-            await client.call("load", {"program": program, "name": "inline spiral"})
-            await client.call("start")
-            await until(lambda: status(client), lambda s: s["job"]["progress"] > 0.2, timeout=20,
-                        what="the job to get a fifth of the way")
-        daemon.proc.send_signal(signal.SIGKILL)
-        daemon.exit_expected = True
-        daemon.proc.wait(10)
-
     async def resume(daemon: Daemon) -> None:
         async with await Client.connect(daemon.socket_path) as client:
             st = await status(client)
@@ -173,7 +175,7 @@ def test_an_inline_program_is_kept_with_the_journal_and_resumes(tetherd: StartDa
             await client.call("resume", {"from_journal": True})
         await record_until_killed(daemon, None, resumed)
 
-    asyncio.run(crash(tetherd(config_text=config)))
+    asyncio.run(kill_mid_job(tetherd(config_text=config), {"program": program, "name": "inline spiral"}, 0.2))
     assert kept.read_text() == program
     asyncio.run(resume(tetherd(config_text=config)))
     asyncio.run(journal_cleared(tmp_path / "journal"))
@@ -193,17 +195,7 @@ def test_a_changed_file_is_refused_with_a_clear_error(tetherd: StartDaemon, tmp_
     gcode.write_text(program)
     config = journaled_printer(tmp_path)
 
-    async def crash(daemon: Daemon) -> None:
-        async with await Client.connect(daemon.socket_path) as client:
-            await client.call("load", {"path": str(gcode)})
-            await client.call("start")
-            await until(lambda: status(client), lambda s: s["job"]["progress"] > 0.05, timeout=20,
-                        what="the job to get going")
-        daemon.proc.send_signal(signal.SIGKILL)
-        daemon.exit_expected = True
-        daemon.proc.wait(10)
-
-    asyncio.run(crash(tetherd(config_text=config)))
+    asyncio.run(kill_mid_job(tetherd(config_text=config), {"path": str(gcode)}, 0.05))
     gcode.write_text(program.replace("E0.05", "E0.06", 1))
 
     async def refused(daemon: Daemon) -> None:
