@@ -17,6 +17,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -31,13 +32,16 @@ class JournalError(Exception):
     """A journal file that exists but cannot be trusted; the message says why."""
 
 
-def default_path() -> Path:
-    """$STATE_DIRECTORY (systemd's StateDirectory=) or $XDG_STATE_HOME/tether, else ~/.local/state/tether."""
+def default_path(machine: str) -> Path:
+    """``<machine>.journal`` in $STATE_DIRECTORY (systemd's StateDirectory=) or $XDG_STATE_HOME/tether, else
+    ~/.local/state/tether: one file per machine, so that tetherds of different machines sharing a folder (a user
+    running the printer and the spider) never take each other's interrupted job."""
+    name = re.sub(r"[^A-Za-z0-9._-]", "_", machine) + ".journal"
     state = os.environ.get("STATE_DIRECTORY")
     if state:
-        return Path(state.split(":")[0]) / "journal"
+        return Path(state.split(":")[0]) / name
     base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
-    return Path(base) / "tether" / "journal"
+    return Path(base) / "tether" / name
 
 
 def encode(record: dict[str, Any]) -> bytes:

@@ -62,7 +62,8 @@ class Service:
         self.server.access_from(settings.server)
         self._reload_lock = asyncio.Lock()
         self._stopping = asyncio.Event()
-        self.journal = Journal(Path(settings.journal.path) if settings.journal.path else default_path())
+        journal = settings.journal.path
+        self.journal = Journal(Path(journal) if journal else default_path(settings.machine.name))
         self.interrupted: dict[str, Any] | None = None  # the journal record of a job a crash interrupted
         self._interrupted_job: object = None
         self.interrupted_error: str | None = None
@@ -153,6 +154,13 @@ class Service:
             return
         if record is None:
             return
+        machine = record.get("machine", self.settings.machine.name)
+        if machine != self.settings.machine.name:
+            # Another machine's interrupted job (a journal path two settings files share): kept for that machine.
+            aside = self.journal.set_aside(f"it is machine {machine!r}'s, this is {self.settings.machine.name!r}")
+            self.interrupted_error = (f"the journal held machine {machine!r}'s interrupted job, not this machine's; "
+                                      f"it is kept as {aside}")
+            return
         job, snapshot = record.get("job") or {}, record.get("planner") or {}
         where = f"line {snapshot['line']}" if "line" in snapshot else "its last recorded point"
         try:
@@ -183,7 +191,8 @@ class Service:
             if self._inline is None or self._inline[0] is not job:
                 return None
             path = str(self.journal.program_path)  # _keep_journal stores the text there before this record
-        return {"job": {"name": job.name, "path": path}, "state": self.machine.state.state.value,
+        return {"machine": self.settings.machine.name, "job": {"name": job.name, "path": path},
+                "state": self.machine.state.state.value,
                 "reason": self.machine.state.reason, "written_at": time.time(),
                 "planner": self.machine.planner.snapshot()}
 

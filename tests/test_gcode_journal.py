@@ -17,7 +17,7 @@ import pytest
 
 from tests.e2e_util import PRINTER9, Daemon, StartDaemon, status, until, wait_state
 from tests.gcode_util import HOME, ORIGIN, distance_to_path
-from tether.daemon.journal import Journal
+from tether.daemon.journal import Journal, default_path
 from tether.planners.gcode.cables import CableGeometry
 from tether.protocol.client import Client
 from tether.protocol.errors import ErrorCode, RpcError
@@ -187,6 +187,38 @@ def test_an_inline_program_is_kept_with_the_journal_and_resumes(tetherd: StartDa
     total = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
     assert s[0] > 0.15 * total  # it went on from where it was, not from the start
     assert s[-1] == pytest.approx(total, abs=0.5)
+
+
+def test_another_machines_interrupted_job_is_neither_taken_nor_overwritten(tetherd: StartDaemon,
+                                                                          tmp_path: Path) -> None:
+    """Two machines' settings naming one journal file: the second does not load the first's interrupted job (nor
+    let its own records replace it); the record is set aside whole and status says whose it is."""
+    program, _ = spiral()
+    gcode = tmp_path / "spiral.gcode"
+    gcode.write_text(program)
+    config = journaled_printer(tmp_path)
+    asyncio.run(kill_mid_job(tetherd(config_text=config), {"path": str(gcode)}, 0.05))
+    other = config.replace('name = "printer9"', 'name = "printer9-twin"', 1)
+    assert other != config
+
+    async def look(daemon: Daemon) -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            st = await status(client)
+            assert st["state"] == "idle" and "machine 'printer9'" in st["interrupted"], st["interrupted"]
+            with pytest.raises(RpcError) as caught:
+                await client.call("resume", {"from_journal": True})
+            assert caught.value.code == ErrorCode.NOT_FOUND and "machine 'printer9'" in caught.value.message
+
+    asyncio.run(look(tetherd(config_text=other)))
+    kept = Journal(tmp_path / "journal.bad").read()
+    assert kept is not None and kept["machine"] == "printer9" and kept["job"]["path"] == str(gcode)
+
+
+def test_each_machine_has_its_own_default_journal(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))
+    assert default_path("printer9") == tmp_path / "printer9.journal"
+    assert default_path("spider") == tmp_path / "spider.journal"
+    assert default_path("../my spider") == tmp_path / ".._my_spider.journal"  # stays in the folder
 
 
 def test_a_changed_file_is_refused_with_a_clear_error(tetherd: StartDaemon, tmp_path: Path) -> None:
