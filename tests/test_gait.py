@@ -260,6 +260,25 @@ def test_a_script_step_in_the_other_gait_waits_for_a_settled_stand(stand_s: floa
     assert {frozenset(t["swinging"]) for t in moving} - {frozenset()} <= {frozenset(d) for d in DIAGONALS}
 
 
+def test_a_live_walk_in_another_gait_stops_the_walk_and_goes_on_in_the_new_gait() -> None:
+    robot = Robot()
+    robot.stand()
+    robot.call(robot.planner._walk, c.WalkParams(direction="forward", speed_mm_s=15.0))
+    robot.run(8.0)
+    assert robot.planner.gait == "creep" and np.any(robot.planner.velocity.value)
+    reply = robot.call(robot.planner._walk, c.WalkParams(direction="forward", speed_mm_s=40.0, gait="trot"))
+    assert isinstance(reply, c.VelocityReply) and reply.gait == "trot"
+    switched = len(robot.ticks)
+    robot.run(20.0)  # the limits layer raises on any setpoint the servos cannot follow
+    after = robot.ticks[switched:]
+    stood = next(i for i, t in enumerate(after) if not np.any(t["velocity"]))  # it came to rest first
+    assert robot.planner.gait == "trot"
+    trotting = [t for t in after[stood:] if np.any(t["velocity"])]
+    assert trotting and max(float(t["velocity"][0]) for t in trotting) == pytest.approx(40.0)
+    pairs = {frozenset(t["swinging"]) for t in trotting} - {frozenset()}
+    assert pairs and pairs <= {frozenset(d) for d in DIAGONALS}
+
+
 def test_a_fault_rejoins_from_where_the_servos_stopped() -> None:
     robot = Robot()
     robot.stand()

@@ -156,7 +156,7 @@ class GaitPlanner(Planner):
         self.applied = np.zeros(3)
         self.ramp_to = np.zeros(3)
         self.gait = o.gait
-        self.next_gait: c.GaitKind | None = None  # a script's new gait, taken up once the robot stands settled
+        self.next_gait: c.GaitKind | None = None  # a new gait, taken up once the robot stands settled
         self.phase = 0.0
         self.swinging = np.zeros(len(self.legs), dtype=bool)
         self.ghost = np.zeros((len(self.legs), 2))
@@ -255,8 +255,8 @@ class GaitPlanner(Planner):
         if self._job is None:
             raise JobError("no job loaded")
         self.motion = motion
-        # Another gait's schedule would read a swing in progress (or the creep's body shift) as its own: a script's
-        # new gait starts from a settled stand, and its step (and the script's clock) waits for it.
+        # Another gait's schedule would read a swing in progress (or the creep's body shift) as its own: a new gait
+        # starts from a settled stand, and the walk (and a script's clock) waits for it.
         if self.next_gait is not None and self._settled():
             self.gait, self.next_gait = self.next_gait, None
         target = self._script_or_live(dt_s, motion) if self.next_gait is None else np.zeros(3)
@@ -656,10 +656,10 @@ class GaitPlanner(Planner):
             raise JobError(f"{self.legs[self.reach_state.leg]} is reaching: `pose stand` puts the foot back first",
                            data={"leg": self.legs[self.reach_state.leg]})
         kind: c.GaitKind = gait or self.gait
-        if kind != self.gait and (self.swinging.any() or not self.velocity.at_rest):
-            raise JobError(f"the gait changes only with the robot standing still (it walks a {self.gait})")
         stride = self._check_velocity(v, kind, self.pose)
-        self.gait, self.command = kind, v
+        # Another gait is taken up from a settled stand (``step``): the robot stops walking this one first.
+        self.next_gait = kind if kind != self.gait else None
+        self.command = v
         sched = self.schedules[kind]
         return c.VelocityReply(vx_mm_s=v[0], vy_mm_s=v[1], yaw_rad_s=v[2], gait=kind, cycle_s=sched.params.cycle_s,
                                stride_mm=stride)
