@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.e2e_util import REPO
+from tests.ik_oracle import foot_of
 from tether.daemon.settings import load_settings
-from tether.planners.gait.config import GaitOptions, build_chains
-from tether.planners.gait.fabrik import forward_kinematics
+from tether.planners.gait.config import GaitOptions
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.gcode.tension import TensionCheck
 from tether.web.scene import (
@@ -22,7 +22,6 @@ from tether.web.scene import (
     Scene,
     SpiderScene,
     Trail,
-    leg_joints,
     rotor_centers,
     scene_for,
     tension_color,
@@ -44,11 +43,16 @@ joint_angles = st.lists(st.floats(-1.2, 1.2), min_size=3, max_size=3)
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(joint_angles, min_size=4, max_size=4))
-def test_leg_kinematics_agree_with_the_gait_planners_own(angles: list[list[float]]) -> None:
-    # The oracle: the planner's vectorised FK (basis stepping), against this module's joint-by-joint rotations.
-    theirs = forward_kinematics(build_chains(SPIDER), np.array(angles))
-    for i, leg in enumerate(SPIDER.legs):
-        np.testing.assert_allclose(leg_joints(SPIDER, leg, angles[i]), theirs[i], atol=1e-9)
+def test_the_legs_are_drawn_where_the_closed_form_puts_them(angles: list[list[float]]) -> None:
+    # The oracle: the spider's leg in closed form (tests/ik_oracle.py), for the joints the setpoints carry.
+    scene = SpiderScene(SPIDER)
+    axes = SPIDER.axis_names()
+    by_axis = {f"{leg}.{j.name}": angles[i][k] for i, leg in enumerate(SPIDER.legs)
+               for k, j in enumerate(SPIDER.joints_of(leg))}
+    scene.update("setpoints", {"axes": axes, "position": [by_axis[a] for a in axes], "velocity": [0.0] * len(axes)})
+    for i, (leg, points) in enumerate(zip(SPIDER.legs, scene.joints(), strict=True)):
+        np.testing.assert_allclose(points[0], SPIDER.legs[leg].mount_mm, atol=1e-9)
+        np.testing.assert_allclose(points[-1], foot_of(SPIDER, leg, np.array(angles[i])), atol=1e-9)
 
 
 def test_the_spider_is_drawn_from_its_joint_setpoints() -> None:

@@ -19,7 +19,8 @@ from numpy.typing import ArrayLike
 
 from tether.planners.base import FloatArray
 from tether.planners.drone import DroneOptions
-from tether.planners.gait.config import GaitOptions
+from tether.planners.gait.config import GaitOptions, build_chains
+from tether.planners.gait.fabrik import forward_kinematics
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.lidar import LidarOptions
 from tether.planners.scene import directions_in_plane
@@ -192,29 +193,6 @@ class PrinterScene(Scene):
         return self.anchors.min(axis=0).tolist(), self.anchors.max(axis=0).tolist()
 
 
-def _rotation(axis: FloatArray, angle_rad: float) -> FloatArray:
-    """Rodrigues' rotation matrix about a unit axis."""
-    x, y, z = axis
-    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    rotation: FloatArray = np.eye(3) + math.sin(angle_rad) * k + (1.0 - math.cos(angle_rad)) * (k @ k)
-    return rotation
-
-
-def leg_joints(options: GaitOptions, leg: str, angles_rad: Sequence[float]) -> FloatArray:
-    """Forward kinematics of one leg, body frame, mm: the mount, then the end of every bone (the last is the
-    foot). Each joint turns about its axis, fixed in the parent's frame; its bone then lies turned with it."""
-    spec = options.legs[leg]
-    frame = _rotation(np.array([0.0, 0.0, 1.0]), spec.mount_yaw_rad)
-    here = np.array(spec.mount_mm, dtype=float)
-    points = [here]
-    for joint, angle in zip(options.joints_of(leg), angles_rad, strict=True):
-        axis = np.array(joint.rotation_axis, dtype=float)
-        frame = frame @ _rotation(axis / np.linalg.norm(axis), float(angle))
-        here = here + frame @ np.array(joint.bone_mm, dtype=float)
-        points.append(here)
-    return np.array(points)
-
-
 class SpiderScene(Scene):
     """The spider in its body frame: the body outline through the leg mounts, each leg joint by joint from the
     joint setpoints, the feet (stance or swing from the gait's ``feet`` topic) and the support polygon."""
@@ -226,6 +204,7 @@ class SpiderScene(Scene):
         self.options = options
         self.legs = list(options.legs)
         self.axes = options.axis_names()
+        self.chains = build_chains(options)
         self.angles = {leg: [j.seed_rad for j in options.joints_of(leg)] for leg in self.legs}
         self.swinging = [False] * len(self.legs)
 
@@ -240,7 +219,8 @@ class SpiderScene(Scene):
             self.swinging = [bool(s) for s in sample["swinging"]]
 
     def joints(self) -> list[FloatArray]:
-        return [leg_joints(self.options, leg, self.angles[leg]) for leg in self.legs]
+        """Each leg's points, body frame, mm: the mount, then the end of every bone (the last is the foot)."""
+        return list(forward_kinematics(self.chains, np.array([self.angles[leg] for leg in self.legs])))
 
     def primitives(self) -> list[Primitive]:
         chains = self.joints()
