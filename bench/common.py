@@ -26,7 +26,7 @@ async def running_machine(axes: int, rate_hz: float = 1000.0) -> Machine:
     await machine.open()
     rows = "".join("[[waypoints]]\n" + "".join(f"cable{i + 1} = {2000.0 + offset}\n" for i in range(axes))
                    for offset in (300.0, -300.0))
-    await machine.load(JobSource(name="bench", text=f"repeat = 10000\n{rows}"))
+    machine.begin(machine.planner.prepare(JobSource(name="bench", text=f"repeat = 10000\n{rows}")))
     machine.fire(Event.START)
     return machine
 

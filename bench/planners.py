@@ -83,7 +83,7 @@ def _ticks(settings: Settings, program: str | Path, ticks: int) -> np.ndarray:
         await machine.open()
         job = JobSource(name="bench", path=str(program)) if isinstance(program, Path) else \
             JobSource(name="bench", text=program)
-        await machine.load(job)
+        machine.begin(machine.planner.prepare(job))
         machine.fire(Event.START)
         period = 1.0 / settings.loop.rate_hz
         times = np.zeros(ticks)

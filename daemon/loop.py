@@ -68,6 +68,7 @@ class MotionLoop:
     def __init__(self, rate_hz: float, tick: Callable[[TickInfo], None], *, gc_in_slack: bool = True,
                  spin_us: float | None = 0.0) -> None:
         self._rate_hz = _check_rate(rate_hz)
+        self._idle = False
         self.spin_us = spin_us  # None: learn it from the measured wake-up latency
         self._spin_ns = AUTO_SPIN_START_NS if spin_us is None else int(spin_us * 1e3)
         self._armed_ns = 0
@@ -96,6 +97,35 @@ class MotionLoop:
     def rate_hz(self) -> float:
         """The rate in force (a requested rate shows here from the tick boundary that applies it)."""
         return self._rate_hz
+
+    @property
+    def idle(self) -> bool:
+        return self._idle
+
+    def rest(self, rate_hz: float) -> None:
+        """Tick at ``rate_hz`` (at most the rate in force), without spinning, from the next deadline on: nothing
+        is moving. ``wake`` ends it."""
+        if self._waker is None:
+            return
+        self._idle = True
+        self._set_period(_period_ns(min(rate_hz, self._rate_hz)))
+
+    def wake(self) -> None:
+        """Back to the full rate at once: the next tick is due now and the grid restarts from it."""
+        if not self._idle:
+            return
+        self._idle = False
+        self._set_period(_period_ns(self._rate_hz))
+        if self._waker is not None and not self._in_tick:
+            now = time.monotonic_ns()
+            if self._deadline > now:
+                self._deadline = now
+                self._prev_deadline = now - self._period
+                self._arm()
+
+    def _set_period(self, period_ns: int) -> None:
+        self._period = period_ns
+        self._late_ns = math.ceil(period_ns * LATE_FRACTION)
 
     def request_rate(self, rate_hz: float) -> None:
         """Change the rate after the current tick, or after the next one when called between ticks.
@@ -148,6 +178,7 @@ class MotionLoop:
         return LoopStats(
             rate_hz=self._rate_hz,
             period_us=self._period / 1e3,
+            resting=self._idle,
             ticks=s.ticks,
             late_ticks=s.late_ticks,
             skipped_ticks=s.skipped_ticks,
@@ -174,7 +205,9 @@ class MotionLoop:
         assert self._waker is not None
         if self.spin_us is not None:
             self._spin_ns = int(self.spin_us * 1e3)
-        self._armed_ns = self._deadline - min(self._spin_ns, self._period // 2)
+        # Resting, the precision of the wake-up is not worth the CPU time of a spin.
+        spin_ns = 0 if self._idle else min(self._spin_ns, self._period // 2)
+        self._armed_ns = self._deadline - spin_ns
         self._waker.arm_at(self._armed_ns)
 
     def _learn_spin(self) -> None:
@@ -249,8 +282,8 @@ class MotionLoop:
             logger.info("motion loop rate %g -> %g Hz", self._rate_hz, self._requested_rate)
         self._rate_hz = self._requested_rate
         self._requested_rate = None
-        self._period = _period_ns(self._rate_hz)
-        self._late_ns = math.ceil(self._period * LATE_FRACTION)
+        if not self._idle:
+            self._set_period(_period_ns(self._rate_hz))
 
     def _finish(self, exc: Exception | None) -> None:
         if self._done is None or self._done.done():

@@ -21,7 +21,7 @@ from tether.daemon.safety import Limiter, LimitFault
 from tether.daemon.settings import Settings
 from tether.daemon.state import LATCHED, MOVING, Event, IllegalTransition, State, StateMachine
 from tether.daemon.transports.base import LinkState, Transport, TransportError, bound_axes
-from tether.planners.base import AxisSpec, Feedback, FloatArray, Job, JobSource, Motion, Planner
+from tether.planners.base import AxisSpec, Feedback, FloatArray, Job, Motion, Planner
 
 log = logging.getLogger(__name__)
 
@@ -69,9 +69,9 @@ class Machine:
         self.slots = self._build_transports(settings)
         self.feedback = Feedback(np.full(len(self.axes.names), np.nan), np.full(len(self.axes.names), np.nan))
         self.tick_index = 0
-        self.loading = False
         self.rate_hz = settings.loop.rate_hz  # the loop rate in force (the service updates it)
         self.unopened: set[str] = set()  # transports that failed to open at start (open(keep_going=True))
+        self.job_ran = False  # the current job has run since it was made current (start then means restart)
 
     def _build_transports(self, settings: Settings) -> list[TransportSlot]:
         slots = []
@@ -188,9 +188,18 @@ class Machine:
             raise IllegalTransition(previous, event)
         if event is Event.START:
             self.check_wire_budget()
+            if previous is State.READY and self.job_ran and self.planner.job is not None:
+                # Part of the job was done before a fault: start means from the start (resume continues).
+                self.planner.begin(self.planner.job, self.limiter.position)
+        if event is Event.RESUME and previous is State.READY:
+            if self.planner.job is None:
+                raise IllegalTransition(previous, event)
+            self.check_wire_budget()
         if event is Event.STOP and previous is State.READY:
             self.planner.unload()
         self.state.fire(event)
+        if self.state.state is State.RUNNING:
+            self.job_ran = True
         return previous, self.state.state
 
     def estop(self, reason: str) -> State:
@@ -238,21 +247,14 @@ class Machine:
                     position[slot.indices] = np.where(np.isfinite(measured), measured, position[slot.indices])
                     self.limiter.reset(position)
 
-    async def load(self, source: JobSource) -> Job:
-        """Prepare a program in a worker thread, then make it current (between ticks)."""
+    def begin(self, job: Job) -> None:
+        """Make a job prepared off the core current (between ticks); the state must allow ``load``."""
         if not self.state.can(Event.LOAD):
             raise IllegalTransition(self.state.state, Event.LOAD)
         self.check_wire_budget()
-        self.loading = True
-        try:
-            job = await asyncio.to_thread(self.planner.prepare, source)
-        finally:
-            self.loading = False
-        if not self.state.can(Event.LOAD):  # the machine changed state while we were parsing
-            raise IllegalTransition(self.state.state, Event.LOAD)
         self.planner.begin(job, self.limiter.position)
+        self.job_ran = False
         self.state.fire(Event.LOAD)
-        return job
 
     def check_wire_budget(self) -> None:
         """Raises WireBudgetExceeded when a transport cannot carry a setpoint every tick at the loop rate."""

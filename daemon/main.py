@@ -12,6 +12,7 @@ from pathlib import Path
 
 from tether.daemon.access import group_id
 from tether.daemon.activation import ActivationError, passed_socket
+from tether.daemon.corelink import CoreGone
 from tether.daemon.logs import setup_logging
 from tether.daemon.server import SocketInUse, bind_unix_socket, lock_socket_path
 from tether.daemon.service import Service
@@ -32,7 +33,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "tether.sock, or $XDG_RUNTIME_DIR/tether.sock when not root)")
     parser.add_argument("--sim", action="store_true", help="drive simulated devices instead of real ones: each "
                         "transport's protocol simulator where it has one, else the in-process sim transport")
-    return parser.parse_args(argv)
+    parser.add_argument("--realtime", type=int, metavar="PRIORITY", help="run the real-time core SCHED_FIFO at "
+                        "PRIORITY (1-99) with its memory locked, overriding loop.realtime_priority; needs "
+                        "CAP_SYS_NICE or an RLIMIT_RTPRIO that allows it (systemd/realtime.conf)")
+    args = parser.parse_args(argv)
+    if args.realtime is not None and not 1 <= args.realtime <= 99:
+        parser.error(f"--realtime takes a priority from 1 to 99, not {args.realtime}")
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,6 +58,9 @@ def _run(args: argparse.Namespace) -> int:
         log.error("invalid settings: %s", exc)
         return 2
     logging.getLogger("tether").setLevel(settings.logging.level)
+    if args.realtime is not None:
+        settings = settings.model_copy(update={"loop": settings.loop.model_copy(
+            update={"realtime_priority": args.realtime})})
     try:
         sock = passed_socket()
     except ActivationError as exc:
@@ -77,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
     except SettingsError as exc:  # a simulator that would not start
         log.error("%s", exc)
         return 2
-    except TransportError as exc:  # a device that cannot be reached or a wrong address: say which, no traceback
+    except (TransportError, CoreGone) as exc:  # a device or the core that cannot start: say why, no traceback
         log.error("cannot start: %s", exc)
         return 1
     finally:

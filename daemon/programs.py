@@ -25,8 +25,9 @@ def _under(path: str, folders: list[Path]) -> bool:
     return any(Path(path).is_relative_to(folder) for folder in folders)
 
 
-def checked_program(requested: str, folders: list[Path]) -> str:
-    """The real path of ``requested`` if `load` may read it; RpcError (forbidden or not found) otherwise.
+def checked_program(requested: str, folders: list[Path], max_bytes: int | None = None) -> str:
+    """The real path of ``requested`` if `load` may read it; RpcError (forbidden, not found, or over
+    ``max_bytes``) otherwise.
 
     A relative path is taken from the first folder.
     """
@@ -41,11 +42,23 @@ def checked_program(requested: str, folders: list[Path]) -> str:
         raise RpcError(ErrorCode.FORBIDDEN, f"{requested}: a symlink leads out of the program folders to {real}",
                        data)
     try:
-        mode = os.stat(real).st_mode
+        info = os.stat(real)
     except OSError as exc:
         raise RpcError(ErrorCode.NOT_FOUND, f"{requested}: {exc.strerror}", {"field": "path"}) from None
+    mode = info.st_mode
     if not stat.S_ISREG(mode):
         kind = ("a device file" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a folder" if stat.S_ISDIR(mode)
                 else "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
         raise RpcError(ErrorCode.FORBIDDEN, f"{requested}: is {kind}, not a regular file", data)
+    if max_bytes is not None and info.st_size > max_bytes:
+        raise RpcError(ErrorCode.JOB_ERROR, f"{requested}: {_size(info.st_size)} is over server.max_program_bytes "
+                       f"({_size(max_bytes)}); raise it in the settings to load larger programs",
+                       {"field": "path", "size_bytes": info.st_size, "max_program_bytes": max_bytes})
     return real
+
+
+def _size(n: int) -> str:
+    for unit, scale in (("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} bytes"

@@ -1,5 +1,5 @@
-"""Topics and subscribers. The tick's publish step only marks which subscriptions are due; they are sent right
-after it, in the slack before the next tick, at the rate each client asked for.
+"""Topics and subscribers, on tetherd's soft side: each snapshot the core publishes sends the subscriptions that are
+due, at the rate each client asked for; none is ever sent the same sample twice.
 
 Subscriptions of one rate fall due together on a shared time grid, and a topic's sample is built and encoded once
 per tick however many clients want it, so fifty status subscribers cost about what one does. A client that reads
@@ -20,27 +20,28 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-Sampler = Callable[[], dict[str, Any]]
+#: A topic's source: (stamp, sample). The stamp names the sample (the snapshot or tick it was taken from): a
+#: subscriber is never sent the same stamp twice.
+Source = Callable[[], tuple[int, dict[str, Any]]]
 
 #: A subscriber whose socket holds more unsent bytes than this is slow: its samples are coalesced.
 HIGH_WATER_BYTES = 256 * 1024
 
 
 class Topics:
-    """Named samplers, each encoded at most once per tick: the core topics, and whatever the planner in force
-    adds (looked up when used, since a settings reload may change the planner)."""
+    """Named sources, each encoded once per stamp: the core topics, and whatever the planner in force adds
+    (looked up when used, since a settings reload may change the planner)."""
 
-    def __init__(self, tick: Callable[[], int], planner_topics: Callable[[], dict[str, Sampler]]) -> None:
-        self._tick = tick
+    def __init__(self, planner_topics: Callable[[], dict[str, Source]]) -> None:
         self._planner_topics = planner_topics
-        self._samplers: dict[str, Sampler] = {}
+        self._sources: dict[str, Source] = {}
         self._cache: dict[str, tuple[int, bytes]] = {}
 
-    def add(self, name: str, sampler: Sampler) -> None:
-        self._samplers[name] = sampler
+    def add(self, name: str, source: Source) -> None:
+        self._sources[name] = source
 
-    def _all(self) -> dict[str, Sampler]:
-        return {**self._planner_topics(), **self._samplers}
+    def _all(self) -> dict[str, Source]:
+        return {**self._planner_topics(), **self._sources}
 
     def names(self) -> list[str]:
         return sorted(self._all())
@@ -48,16 +49,17 @@ class Topics:
     def __contains__(self, name: str) -> bool:
         return name in self._all()
 
-    def encoded(self, name: str) -> bytes:
-        """The topic's newest sample as JSON. KeyError when the topic no longer exists."""
-        tick = self._tick()
+    def encoded(self, name: str) -> tuple[int, bytes]:
+        """The topic's newest sample as (stamp, JSON). KeyError when the topic no longer exists, LookupError
+        when it has no sample yet."""
+        source = self._sources.get(name) or self._planner_topics()[name]
+        stamp, sample = source()
         cached = self._cache.get(name)
-        if cached is not None and cached[0] == tick:
-            return cached[1]
-        sampler = self._samplers.get(name) or self._planner_topics()[name]
-        data = json.dumps(sampler(), separators=(",", ":"), allow_nan=False).encode()
-        self._cache[name] = (tick, data)
-        return data
+        if cached is not None and cached[0] == stamp:
+            return cached
+        data = json.dumps(sample, separators=(",", ":"), allow_nan=False).encode()
+        self._cache[name] = (stamp, data)
+        return stamp, data
 
 
 class Subscription:
@@ -72,9 +74,10 @@ class Subscription:
         self.period_s = 1.0 / rate_hz
         self.writer = writer
         self.missed = dict.fromkeys(names, 0)
+        self._sent_stamp: dict[str, int] = {}
         self.sent = 0
         self.next_due = 0.0
-        hub.subscriptions.add(self)
+        hub.add(self)
 
     def _frame(self, name: str, sample: bytes) -> bytes:
         head = (f'{{"jsonrpc":"2.0","method":"notify","params":{{"subscription":{self.id},"topic":"{name}",'
@@ -90,16 +93,21 @@ class Subscription:
                 self.missed[name] += 1
                 continue
             try:
-                sample = self.hub.topics.encoded(name)
+                stamp, sample = self.hub.topics.encoded(name)
+            except LookupError:
+                continue  # nothing sampled yet
             except Exception:
                 log.exception("sampling topic %s", name)
                 continue
+            if self._sent_stamp.get(name) == stamp:
+                continue  # nothing new since the last one sent
+            self._sent_stamp[name] = stamp
             self.writer.write(self._frame(name, sample))
             self.missed[name] = 0
             self.sent += 1
 
     def cancel(self) -> None:
-        self.hub.subscriptions.discard(self)
+        self.hub.discard(self)
 
 
 class Hub:
@@ -107,16 +115,28 @@ class Hub:
     the next tick. Subscriptions of one rate fall due on the same tick (a shared time grid), so the sample they
     share is encoded once."""
 
-    def __init__(self, topics: Topics) -> None:
+    def __init__(self, topics: Topics, on_change: Callable[[], None] | None = None) -> None:
         self.topics = topics
         self.subscriptions: set[Subscription] = set()
+        self._on_change = on_change  # told when a subscription comes or goes
+
+    def add(self, sub: Subscription) -> None:
+        self.subscriptions.add(sub)
+        if self._on_change is not None:
+            self._on_change()
+
+    def discard(self, sub: Subscription) -> None:
+        if sub in self.subscriptions:
+            self.subscriptions.discard(sub)
+            if self._on_change is not None:
+                self._on_change()
 
     def after_tick(self) -> None:
+        """Send every subscription that is due, from the snapshot of the tick just received."""
         if not self.subscriptions:
             return
         now = time.monotonic()
-        loop = asyncio.get_running_loop()
-        for sub in self.subscriptions:
+        for sub in list(self.subscriptions):
             if now >= sub.next_due:
                 sub.next_due = (math.floor(now / sub.period_s) + 1) * sub.period_s
-                loop.call_soon(sub.send)
+                sub.send()

@@ -1,7 +1,9 @@
-"""tetherd as a whole: settings, the machine, the motion loop and the socket server, wired together.
+"""tetherd's soft side: settings, the socket server, preflight, the journal and status, around the real-time core.
 
-Method handlers live here because each is a few lines that join the protocol to the machine; the machine itself
-knows nothing about JSON-RPC.
+The machine, its motion loop and its transports run in the core process (tether.daemon.core); this side sends it
+commands and reads the snapshot it publishes after every tick. Status, subscriptions and the journal are built
+from snapshots, so no request can reach into a tick. Method handlers live here because each is a few lines that
+join the protocol to the core; the core knows nothing about JSON-RPC.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import signal
 import socket
@@ -20,18 +23,21 @@ from typing import Any
 from pydantic import BaseModel
 from watchfiles import awatch
 
+from tether.daemon.core import client_events, illegal, job_error
+from tether.daemon.corelink import CoreGone, CoreLink, Launch, spawn_core
 from tether.daemon.journal import Journal, JournalError, default_path
-from tether.daemon.loop import MotionLoop, TickInfo
-from tether.daemon.machine import Machine, NotAtRest, WireBudgetExceeded, nan_to_none
+from tether.daemon.machine import axis_spec
 from tether.daemon.notify import Notifier, Watchdog, watchdog_interval_ns
+from tether.daemon.plugins import planner_class
 from tether.daemon.programs import checked_program, program_dirs
-from tether.daemon.pubsub import Hub, Subscription, Topics
+from tether.daemon.pubsub import Hub, Source, Subscription, Topics
 from tether.daemon.server import Connection, Route, Server
 from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, with_value
 from tether.daemon.simulators import FaultsResult, InjectParams, InjectResult, SimulatorHost
-from tether.daemon.state import MOVING, Event, IllegalTransition, State, allowed_events
-from tether.daemon.transports.base import Transport
-from tether.planners.base import JobError, JobSource
+from tether.daemon.snapshot import JobView, Snapshot
+from tether.daemon.state import TRANSITIONS, Event, IllegalTransition, State
+from tether.daemon.worker import PreflightCancelled, PreflightWorker
+from tether.planners.base import JobError, JobSource, Planner
 from tether.protocol import messages as m
 from tether.protocol.errors import ErrorCode, RpcError
 
@@ -39,107 +45,178 @@ log = logging.getLogger(__name__)
 
 #: Settings sections whose change means building the machine again (transports reopened).
 STRUCTURAL = ("axes", "transports", "planner")
-#: How long SIGTERM waits for a controlled stop before it cuts the drives.
-SHUTDOWN_STOP_S = 10.0
+#: How long SIGTERM waits for the machine to come to rest on its path before it cuts the drives.
+SHUTDOWN_STOP_S = 1.5
+#: A restarted core that dies again sooner than this is not restarted again: tetherd exits instead.
+CORE_MIN_LIFE_S = 5.0
 
 
 class Service:
-    def __init__(self, settings: Settings, source: str, *, simulators: SimulatorHost | None = None) -> None:
+    def __init__(self, settings: Settings, source: str, *, simulators: SimulatorHost | None = None,
+                 launch_core: Launch = spawn_core) -> None:
         self.settings = settings
         self.simulators = simulators  # --sim: every settings file read later is simulated too
         self.source = source
         self.loaded_at = time.time()
         self.last_error: str | None = None
         self.started = time.monotonic()
-        self.machine = Machine(settings)
-        self.loop = MotionLoop(settings.loop.rate_hz, self._tick, gc_in_slack=settings.loop.gc_in_slack,
-                               spin_us=_spin(settings))
+        self.core = CoreLink(self._on_snapshot, self._on_core_exit, launch_core)
+        self.preflight = PreflightWorker()
+        self.loading = False
+        self.planner = _shadow_planner(settings)  # the planner's methods and topics, for routes and schema
         self.topics = self._topics()
-        self.hub = Hub(self.topics)
+        self.hub = Hub(self.topics, on_change=self._send_topic_periods)
         self.routes = self._routes()
         self.server = Server(self.routes, max_frame_bytes=settings.server.max_frame_bytes,
                              max_connections=settings.server.max_connections)
         self.server.access_from(settings.server)
         self._reload_lock = asyncio.Lock()
         self._stopping = asyncio.Event()
+        self._core_failed: asyncio.Future[str] | None = None
+        self._core_started = 0.0
         journal = settings.journal.path
         self.journal = Journal(Path(journal) if journal else default_path(settings.machine.name))
         self.interrupted: dict[str, Any] | None = None  # the journal record of a job a crash interrupted
-        self._interrupted_job: object = None
+        self._interrupted_job: int | None = None  # its JobView id in the core
         self.interrupted_error: str | None = None
-        # The job loaded from inline text, the text, and whether the journal holds it yet.
-        self._inline: tuple[object, str, bool] | None = None
+        # The job loaded from inline text (its JobView id), the text, and whether the journal holds it yet.
+        self._inline: tuple[int, str, bool] | None = None
         self._journal_due = asyncio.Event()
         self._journal_state: State | None = None
         self.notifier = Notifier()
         self.watchdog = Watchdog(self.notifier, watchdog_interval_ns())
         self._notified_state: State | None = None
         self._schema_cache: tuple[dict[str, Route], m.SchemaResult] | None = None
+        self._status_cache: tuple[Snapshot, int, m.StatusResult] | None = None
+        self._soft_version = 0  # bumped by anything status shows that the snapshot does not carry
 
-    def _tick(self, info: TickInfo) -> None:
-        self.machine.tick(info)
+    @property
+    def snapshot(self) -> Snapshot:
+        latest = self.core.latest
+        if latest is None:
+            raise CoreGone("the real-time core has not started")
+        return latest
+
+    def _on_snapshot(self, snap: Snapshot) -> None:
+        """Every tick's snapshot, as it arrives: subscriptions, the journal, systemd."""
         self.hub.after_tick()
-        if self.machine.state.state is not self._journal_state:  # every state change is journaled at once
-            self._journal_state = self.machine.state.state
+        if snap.state is not self._journal_state:  # every state change is journaled at once
+            self._journal_state = snap.state
             self._journal_due.set()
-        self.watchdog.tick(info.started_ns)
-        if self.machine.state.state is not self._notified_state:
+        self.watchdog.tick(snap.started_ns)
+        if snap.state is not self._notified_state:
             self.notifier.status(self._status_line())
+
+    def _on_core_exit(self, reason: str) -> None:
+        if self._core_failed is not None and not self._core_failed.done():
+            self._core_failed.set_result(reason)
 
     def _status_line(self) -> str:
         """One line for `systemctl status`: the state, why, and the job."""
-        state = self._notified_state = self.machine.state.state
-        job = self.machine.planner.job
-        reason = self.machine.state.reason
-        return (f"{self.settings.machine.name}: {state.value}" + (f" ({reason})" if reason else "")
-                + (f", job {job.name}" if job is not None else ""))
+        snap = self.snapshot
+        self._notified_state = snap.state
+        return (f"{self.settings.machine.name}: {snap.state.value}" + (f" ({snap.reason})" if snap.reason else "")
+                + (f", job {snap.job.name}" if snap.job is not None else ""))
+
+    def _changed(self) -> None:
+        self._soft_version += 1
 
     # ----- lifecycle -------------------------------------------------------------------------------------------
 
     async def run(self, sock: socket.socket, watch: bool = True) -> None:
-        await self.machine.open(keep_going=True)  # a device that is not ready: up in fault, `clear` retries
-        await self._load_interrupted()
-        await self.server.start(sock)
         loop = asyncio.get_running_loop()
         loop.add_signal_handler(signal.SIGTERM, self._stopping.set)
         loop.add_signal_handler(signal.SIGINT, self._stopping.set)
-        loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(self._reload_logged("SIGHUP")))
-        tasks = [loop.create_task(self.loop.run(), name="motion-loop"),
-                 loop.create_task(self._keep_journal(), name="journal")]
-        if watch and os.path.exists(self.source):
-            tasks.append(loop.create_task(self._watch_settings(), name="settings-watch"))
-        stopper = loop.create_task(self._stopping.wait())
-        log.info("tetherd ready: %s, %d axes, %g Hz", self.settings.machine.name, len(self.machine.axes.names),
-                 self.loop.rate_hz)
-        self.notifier.ready(self._status_line())
-        await asyncio.wait([tasks[0], stopper], return_when=asyncio.FIRST_COMPLETED)
-        stopper.cancel()
-        died = tasks[0].done() and tasks[0].exception() is not None
-        await self._shutdown(tasks, loop_alive=not died)
-        if died:
-            tasks[0].result()  # re-raise the loop's failure, now that the drives are safe
+        await self._start_core()
+        await self.preflight.warm()
+        tasks = [loop.create_task(self._keep_journal(), name="journal"),
+                 loop.create_task(self._supervise_core(), name="core-supervisor")]
+        try:
+            await self._interruptible(self._load_interrupted())
+            if self._stopping.is_set():
+                return
+            await self.server.start(sock)
+            loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(self._reload_logged("SIGHUP")))
+            if watch and os.path.exists(self.source):
+                tasks.append(loop.create_task(self._watch_settings(), name="settings-watch"))
+            log.info("tetherd ready: %s, %d axes, %g Hz (core pid %s)", self.settings.machine.name,
+                     len(self.settings.axes), self.settings.loop.rate_hz, self.core.pid)
+            self.notifier.ready(self._status_line())
+            await self._stopping.wait()
+        finally:
+            await self._shutdown(tasks)
+        if self._core_failed is not None and self._core_failed.done() and self.core.pid is None:
+            raise CoreGone(self._core_failed.result())
 
-    async def _shutdown(self, tasks: list[asyncio.Task[None]], *, loop_alive: bool) -> None:
-        log.info("stopping: %s", self.machine.state.state.value)
+    async def _interruptible(self, work: Awaitable[None]) -> None:
+        """Run ``work`` unless SIGTERM comes first (then a preflight under way is ended with its process)."""
+        task = asyncio.ensure_future(work)
+        stopper = asyncio.ensure_future(self._stopping.wait())
+        await asyncio.wait([task, stopper], return_when=asyncio.FIRST_COMPLETED)
+        stopper.cancel()
+        if not task.done():
+            self.preflight.cancel()
+            task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, PreflightCancelled):
+            await task
+
+    async def _start_core(self) -> None:
+        self._core_failed = asyncio.get_running_loop().create_future()
+        await self.core.start(self.settings, self.source)
+        self._core_started = time.monotonic()
+
+    async def _supervise_core(self) -> None:
+        """A core that dies is reported and started again in fault (the devices' own watchdogs have stopped the
+        motors: the core's links went silent); the interrupted job is offered from the journal as after a crash.
+        A restarted core that dies again within CORE_MIN_LIFE_S ends tetherd, for systemd to restart it."""
+        restarted = False
+        while True:
+            assert self._core_failed is not None
+            reason = await asyncio.shield(self._core_failed)
+            if restarted and time.monotonic() - self._core_started < CORE_MIN_LIFE_S:
+                log.critical("%s, again right after it was restarted: tetherd stops", reason)
+                self.core.latest = None
+                self._stopping.set()
+                return
+            log.critical("%s; starting it again in fault", reason)
+            await self._start_core()
+            restarted = True
+            await self._load_interrupted()
+            await self.core.call("fault", reason)
+            self._changed()
+
+    async def _shutdown(self, tasks: list[asyncio.Task[None]]) -> None:
+        """SIGTERM: a job in motion pauses on its path (its journal is kept, so the next tetherd offers
+        `resume --from-journal`), the socket closes, the core closes its transports and exits."""
+        log.info("stopping")
         self.notifier.stopping()
-        if not loop_alive:  # nothing can run a controlled stop any more
-            self.machine.estop("the motion loop failed")
-        elif self.machine.state.can(Event.STOP) and self.machine.state.state in MOVING:
-            self.machine.fire(Event.STOP)
-        deadline = time.monotonic() + SHUTDOWN_STOP_S
-        while self.machine.state.state in MOVING and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
-        if self.machine.state.state in MOVING:
-            self.machine.estop("shutdown: the controlled stop took too long")
-        self.loop.stop()
+        self.preflight.cancel()
+        if self.core.latest is not None and self.core.pid is not None:
+            await self._come_to_rest()
+            self._journal_due.set()
+            await asyncio.sleep(0)  # the journal writes the paused state before it is cancelled
+            await self._flush_journal()
         await self.server.close()
         for task in tasks:
             task.cancel()
-        for task in tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        await self.machine.close()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await self.preflight.close()
+        await self.core.close()
         self.notifier.close()
+
+    async def _come_to_rest(self) -> None:
+        snap = self.snapshot
+        try:
+            if snap.state in (State.RUNNING, State.REVERSING):
+                await self.core.call("fire", Event.PAUSE)
+            deadline = time.monotonic() + SHUTDOWN_STOP_S
+            while not (self.snapshot.at_rest and self.snapshot.state not in (State.RUNNING, State.REVERSING)):
+                if time.monotonic() > deadline:
+                    await self.core.call("estop", "shutdown: the machine did not come to rest in time")
+                    break
+                await asyncio.sleep(0.01)
+        except (RpcError, CoreGone) as exc:
+            log.error("controlled stop at shutdown: %s", exc)
 
     # ----- the job journal -------------------------------------------------------------------------------------
 
@@ -164,71 +241,112 @@ class Service:
         job, snapshot = record.get("job") or {}, record.get("planner") or {}
         where = f"line {snapshot['line']}" if "line" in snapshot else "its last recorded point"
         try:
-            loaded = await self.machine.load(JobSource(name=str(job.get("name", "interrupted")),
-                                                       path=str(job["path"])))
-        except (JobError, KeyError) as exc:
+            loaded = await self._prepare_and_begin(JobSource(name=str(job.get("name", "interrupted")),
+                                                             path=str(job["path"])))
+        except (JobError, KeyError, RpcError) as exc:
             self.interrupted_error = f"the interrupted job {job.get('name')!r} cannot be loaded again: {exc}"
             log.error("%s", self.interrupted_error)
             return
-        if loaded.summary().get("sha256", snapshot.get("sha256")) != snapshot.get("sha256"):
+        if loaded.summary.get("sha256", snapshot.get("sha256")) != snapshot.get("sha256"):
             self.interrupted_error = (f"{job['path']} has changed since it was interrupted (content hash differs); "
                                       "`resume --from-journal` will refuse it")
             log.error("%s", self.interrupted_error)
-        self.interrupted, self._interrupted_job = record, loaded
+        self.interrupted, self._interrupted_job = record, loaded.id
+        self._changed()
         log.warning("job %s was interrupted at %s; it is loaded: `tetherctl resume --from-journal` continues it, "
                     "`start` runs it from the beginning", loaded.name, where)
 
     def _journal_record(self) -> dict[str, Any] | None:
-        job = self.machine.planner.job
+        snap = self.snapshot
+        job = snap.job
         if self.interrupted is not None:
-            if job is self._interrupted_job:
+            if job is not None and job.id == self._interrupted_job:
                 return None  # the interrupted job's record stays as it is until it is resumed
             self.interrupted = self.interrupted_error = None  # it was stopped or replaced: the journal moves on
+            self._changed()
         if job is None:
             return None
-        path = getattr(job, "path", None)
+        path = job.path
         if path is None:
-            if self._inline is None or self._inline[0] is not job:
+            if self._inline is None or self._inline[0] != job.id:
                 return None
             path = str(self.journal.program_path)  # _keep_journal stores the text there before this record
         return {"machine": self.settings.machine.name, "job": {"name": job.name, "path": path},
-                "state": self.machine.state.state.value,
-                "reason": self.machine.state.reason, "written_at": time.time(),
-                "planner": self.machine.planner.snapshot()}
+                "state": snap.state.value, "reason": snap.reason, "written_at": time.time(),
+                "planner": snap.planner}
 
     async def _keep_journal(self) -> None:
         """Write the journal at a bounded rate while a job is loaded, at once on a state change; clear it when
         the job has ended. The writes (fsync) run in a worker thread, off the event loop."""
-        had_job = False
         while True:
+            # asyncio.timeout turns only its own expiry into TimeoutError: a cancellation always gets through.
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._journal_due.wait(), self.settings.journal.interval_s)
+                async with asyncio.timeout(self.settings.journal.interval_s):
+                    await self._journal_due.wait()
             self._journal_due.clear()
-            record = self._journal_record()
-            try:
-                if record is not None:
-                    inline = self._inline
-                    if inline is not None and inline[0] is self.machine.planner.job and not inline[2]:
-                        await asyncio.to_thread(self.journal.keep_program, inline[1])
-                        self._inline = (inline[0], inline[1], True)
-                    await asyncio.to_thread(self.journal.write, record)
-                    had_job = True
-                elif had_job and self.machine.planner.job is None:
-                    await asyncio.to_thread(self.journal.clear)
-                    had_job = False
-            except OSError as exc:
-                log.error("cannot write the job journal %s: %s", self.journal.path, exc)
+            await self._flush_journal()
+
+    async def _flush_journal(self) -> None:
+        if self.core.latest is None:
+            return
+        record = self._journal_record()
+        try:
+            if record is not None:
+                inline = self._inline
+                snap_job = self.snapshot.job
+                if inline is not None and snap_job is not None and inline[0] == snap_job.id and not inline[2]:
+                    await asyncio.to_thread(self.journal.keep_program, inline[1])
+                    self._inline = (inline[0], inline[1], True)
+                await asyncio.to_thread(self.journal.write, record)
+            elif self.snapshot.job is None and self.interrupted is None and self.journal.path.exists():
+                await asyncio.to_thread(self.journal.clear)
+        except OSError as exc:
+            log.error("cannot write the job journal %s: %s", self.journal.path, exc)
 
     def request_stop(self) -> None:
         self._stopping.set()
 
     def _topics(self) -> Topics:
-        # Samplers look the machine up when they run: a settings reload may have replaced it.
-        topics = Topics(lambda: self.machine.tick_index, lambda: self.machine.planner.topics())
-        topics.add("status", lambda: self.status().model_dump(mode="json"))
-        topics.add("setpoints", lambda: self.machine.setpoint_sample())
-        topics.add("feedback", lambda: self.machine.feedback_sample())
+        topics = Topics(self._planner_topics)
+        topics.add("status", lambda: (self.core.sequence, self.status().model_dump(mode="json")))
+        topics.add("setpoints", self._setpoint_sample)
+        topics.add("feedback", self._feedback_sample)
         return topics
+
+    def _planner_topics(self) -> dict[str, Source]:
+        """The planner's topics are sampled in the core at the rate subscribers ask (_send_topic_periods); a
+        subscriber gets the newest sample the core sent, stamped with the tick it was taken at."""
+        def newest(name: str) -> Source:
+            def sample() -> tuple[int, dict[str, Any]]:
+                found = self.core.samples.get(name)
+                if found is None:
+                    raise LookupError(f"no sample of {name} yet")
+                return found
+
+            return sample
+
+        return {name: newest(name) for name in self.planner.topics()}
+
+    def _send_topic_periods(self) -> None:
+        planner_topics = set(self.planner.topics())
+        periods: dict[str, float] = {}
+        for sub in self.hub.subscriptions:
+            for name in sub.names:
+                if name in planner_topics:
+                    periods[name] = min(periods.get(name, math.inf), sub.period_s)
+        wanted_hz = max((1.0 / sub.period_s for sub in self.hub.subscriptions), default=0.0)
+        if self.core.latest is not None:
+            self.core.tell("topics", periods, wanted_hz)
+
+    def _setpoint_sample(self) -> tuple[int, dict[str, Any]]:
+        snap = self.snapshot
+        return self.core.sequence, {"t": snap.t, "tick": snap.tick, "axes": list(self.settings.axes),
+                                    "position": snap.position, "velocity": snap.velocity}
+
+    def _feedback_sample(self) -> tuple[int, dict[str, Any]]:
+        snap = self.snapshot
+        return self.core.sequence, {"t": snap.t, "tick": snap.tick, "axes": list(self.settings.axes),
+                                    "position": snap.feedback_position, "velocity": snap.feedback_velocity}
 
     # ----- settings --------------------------------------------------------------------------------------------
 
@@ -261,6 +379,7 @@ class Service:
                 prepared = await self.simulators.prepare(new, self.source) if self.simulators else None
             except SettingsError as exc:
                 self.last_error = str(exc)
+                self._changed()
                 raise RpcError(ErrorCode.INVALID_SETTINGS, str(exc),
                                {"file": exc.source, "errors": [{"field": f, "message": r} for f, r in exc.errors]}
                                ) from None
@@ -276,43 +395,32 @@ class Service:
                 await self.simulators.commit(prepared)
             self.loaded_at = time.time()
             self.last_error = None
+            self._changed()
             return m.ReloadResult(source=self.source, changed=changed, restart_needed=restart)
 
     async def _apply(self, new: Settings) -> tuple[list[str], list[str]]:
         """Make ``new`` the settings in force; refuses idle-only changes while a job is loaded or running."""
         changes = list(changed_fields(self.settings, new))
         idle_only = [path for path, flags in changes if not flags.get("live")]
-        if idle_only and not self.machine.idle:
+        snap = self.snapshot
+        if idle_only and not snap.idle:
             message = (f"{', '.join(idle_only)} can only change with the machine idle "
-                       f"(it is {self.machine.state.state.value} with a job loaded); stop the job first")
+                       f"(it is {snap.state.value} with a job loaded); stop the job first")
             self.last_error = message
+            self._changed()
             raise RpcError(ErrorCode.BUSY, message, {"fields": idle_only})
-        if any(path.split(".")[0] in STRUCTURAL for path in idle_only):
-            await self._rebuild(new)
-        if new.loop.rate_hz != self.settings.loop.rate_hz:
-            self.loop.request_rate(new.loop.rate_hz)
-            self.machine.rate_hz = new.loop.rate_hz
-        self.loop.spin_us = _spin(new)
+        rebuild = any(path.split(".")[0] in STRUCTURAL for path in idle_only)
+        await self.core.call("apply", new, self.source, rebuild)
+        if rebuild:
+            self.planner = _shadow_planner(new)
+            self.server.routes = self.routes = self._routes()
         logging.getLogger("tether").setLevel(new.logging.level)
         self.server.max_frame_bytes = new.server.max_frame_bytes
         self.server.max_connections = new.server.max_connections
         self.server.access_from(new.server)
         self.settings = new
+        self._changed()
         return [p for p, _ in changes], [p for p, flags in changes if flags.get("restart")]
-
-    async def _rebuild(self, new: Settings) -> None:
-        """Swap in a machine built from ``new`` (idle only). If it cannot open, the old one stays."""
-        replacement = Machine(new)
-        old = self.machine
-        await old.close()
-        try:
-            await replacement.open()
-        except Exception as exc:
-            await old.open()
-            raise RpcError(ErrorCode.INVALID_SETTINGS, f"new settings cannot open their transports: {exc}") from None
-        replacement.state = old.state
-        self.machine = replacement
-        self.server.routes = self.routes = self._routes()
 
     # ----- methods ---------------------------------------------------------------------------------------------
 
@@ -320,7 +428,7 @@ class Service:
         handlers: dict[str, Callable[..., Awaitable[BaseModel]]] = {
             "ping": self._ping, "status": self._status, "load": self._load, "start": self._event(Event.START),
             "pause": self._event(Event.PAUSE), "resume": self._resume, "reverse": self._event(Event.REVERSE),
-            "stop": self._event(Event.STOP), "estop": self._estop, "clear": self._clear, "set": self._set,
+            "stop": self._stop, "estop": self._estop, "clear": self._clear, "set": self._set,
             "settings.get": self._settings_get, "reload": self._reload, "subscribe": self._subscribe,
             "unsubscribe": self._unsubscribe, "schema": self._schema,
         }
@@ -331,37 +439,53 @@ class Service:
             routes["sim.faults"] = Route(m.MethodSpec(m.NoParams, FaultsResult, "read",
                                                       "the faults each simulated transport can show (--sim)"),
                                          self._faults)
-        for name, method in self.machine.planner.methods().items():
+        for name, method in self.planner.methods().items():
             spec = m.MethodSpec(method.params, method.result, method.access, method.summary)
-            routes[name] = Route(spec, _planner_handler(method.handler))
+            routes[name] = Route(spec, self._planner_method(name))
         return routes
 
+    def _planner_method(self, name: str) -> Callable[[BaseModel, Connection], Awaitable[BaseModel]]:
+        async def route(params: BaseModel, conn: Connection) -> BaseModel:
+            result: BaseModel = await self._core_call("method", name, params)
+            return result
+
+        return route
+
+    async def _core_call(self, name: str, *args: Any) -> Any:
+        try:
+            return await self.core.call(name, *args)
+        except CoreGone as exc:
+            raise RpcError(ErrorCode.FAULT, str(exc)) from None
+
     def status(self) -> m.StatusResult:
-        machine = self.machine
-        job = machine.planner.job
+        snap = self.snapshot
+        cached = self._status_cache
+        if cached is not None and cached[0] is snap and cached[1] == self._soft_version:
+            return cached[2]
+        job = snap.job
         job_status = None
         if job is not None:
-            reached, duration, rate = machine.planner.progress()
+            reached, duration, rate = snap.progress
             job_status = m.JobStatus(name=job.name, progress=min(1.0, reached / duration) if duration > 0 else 1.0,
-                                     elapsed_s=reached, duration_s=duration,
-                                     speed_factor=machine.planner.speed_factor, rate=rate)
-        axes = machine.axes
-        fb = nan_to_none(machine.feedback.position)
-        return m.StatusResult(
-            machine=self.settings.machine.name, state=machine.state.state, reason=machine.state.reason,
-            allowed=_client_events(machine.state.state), job=job_status,
-            loop=self.loop.stats(),
-            axes=[m.AxisStatus(name=name, unit=axes.units[i], setpoint=float(machine.limiter.position[i]),
-                               velocity=float(machine.limiter.velocity[i]),
-                               feedback=fb[i])
-                  for i, name in enumerate(axes.names)],
-            transports=[_transport_status(s.transport) for s in machine.slots],
+                                     elapsed_s=reached, duration_s=duration, speed_factor=snap.speed_factor,
+                                     rate=rate)
+        units = [axis.UNIT.replace("_", "/") for axis in self.settings.axes.values()]
+        result = m.StatusResult(
+            machine=self.settings.machine.name, state=snap.state, reason=snap.reason,
+            allowed=client_events(snap.state), job=job_status,
+            loop=m.LoopStats.model_validate(snap.loop),
+            axes=[m.AxisStatus(name=name, unit=units[i], setpoint=snap.position[i], velocity=snap.velocity[i],
+                               feedback=snap.feedback_position[i])
+                  for i, name in enumerate(self.settings.axes)],
+            transports=[m.TransportStatus.model_validate(t) for t in snap.transports],
             settings=m.SettingsStatus(source=self.source, loaded_at=self.loaded_at, last_error=self.last_error),
-            planner={"kind": self.settings.planner.kind, "loading": machine.loading, **machine.planner.snapshot()},
+            planner={"kind": self.settings.planner.kind, "loading": self.loading, **snap.planner},
             uptime_s=time.monotonic() - self.started,
             interrupted=self.interrupted_error or (
                 f"{self.interrupted['job']['name']} at line {self.interrupted['planner'].get('line', '?')}"
                 if self.interrupted else None))
+        self._status_cache = (snap, self._soft_version, result)
+        return result
 
     async def _ping(self, params: BaseModel, conn: Connection) -> m.PingResult:
         return m.PingResult(monotonic_s=time.monotonic())
@@ -371,86 +495,86 @@ class Service:
 
     def _event(self, event: Event) -> Callable[[BaseModel, Connection], Awaitable[m.TransitionResult]]:
         async def handler(params: BaseModel, conn: Connection) -> m.TransitionResult:
-            return self._transition(event)
+            return await self._transition(event)
 
         return handler
 
-    def _transition(self, event: Event) -> m.TransitionResult:
-        try:
-            previous, state = self.machine.fire(event)
-        except IllegalTransition as exc:
-            raise _illegal(exc) from None
-        except WireBudgetExceeded as exc:
-            raise self._over_budget(exc) from None
-        log.info("%s: %s -> %s", event.value, previous.value, state.value)
+    async def _transition(self, event: Event) -> m.TransitionResult:
+        previous, state = await self._core_call("fire", event)
         return m.TransitionResult(state=state, previous=previous)
 
+    async def _stop(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
+        if self.preflight.cancel():  # a stop while a program is being read ends its preflight
+            log.info("stop: the preflight under way was cancelled")
+            state = self.snapshot.state
+            if (state, Event.STOP) not in TRANSITIONS:
+                return m.TransitionResult(state=state, previous=state)
+        return await self._transition(Event.STOP)
+
     async def _resume(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
+        """Continue: a paused or reversing job goes forward, a job in ready after a fault continues where it
+        stopped, and the job a crash interrupted continues from its journal (with or without from_journal)."""
         assert isinstance(params, m.ResumeParams)
-        if not params.from_journal:
-            return self._transition(Event.RESUME)
-        record, job = self.interrupted, self.machine.planner.job
-        if record is None or job is None:
+        record, job = self.interrupted, self.snapshot.job
+        interrupted = record is not None and job is not None and job.id == self._interrupted_job
+        if not params.from_journal and not (interrupted and self.snapshot.state is State.READY):
+            return await self._transition(Event.RESUME)
+        if record is None or job is None or job.id != self._interrupted_job:
             raise RpcError(ErrorCode.NOT_FOUND, self.interrupted_error or "no interrupted job to resume: the "
                            "journal was empty when tetherd started")
-        if not self.machine.state.can(Event.START):
-            raise _illegal(IllegalTransition(self.machine.state.state, Event.START))
-        try:
-            self.machine.planner.restore(job, self.machine.limiter.position, record.get("planner") or {})
-        except JobError as exc:
-            raise RpcError(ErrorCode.JOB_ERROR, str(exc)) from None
+        previous, state = await self._core_call("restore", record.get("planner") or {})
         self.interrupted = self.interrupted_error = None
-        return self._transition(Event.START)
+        self._changed()
+        return m.TransitionResult(state=state, previous=previous)
 
     async def _estop(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
         assert isinstance(params, m.EstopParams)
-        previous = self.machine.state.state
-        state = self.machine.estop(params.reason)
+        previous, state = await self._core_call("estop", params.reason)
         return m.TransitionResult(state=state, previous=previous)
 
     async def _clear(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
+        previous, state = await self._core_call("clear")
+        return m.TransitionResult(state=state, previous=previous)
+
+    async def _prepare_and_begin(self, source: JobSource) -> JobView:
+        """Preflight ``source`` in the worker process, then make it current in the core."""
+        state = self.snapshot.state
+        if (state, Event.LOAD) not in TRANSITIONS:
+            raise illegal(IllegalTransition(state, Event.LOAD))
+        self.loading = True
+        self._changed()
         try:
-            self.machine.check_clear()  # before the transports come back: never re-arm drives while braking
-        except IllegalTransition as exc:
-            raise _illegal(exc) from None
-        except NotAtRest as exc:
-            raise RpcError(ErrorCode.BUSY, str(exc)) from None
-        try:
-            await self.machine.recover_transports()
-        except Exception as exc:
-            raise RpcError(ErrorCode.FAULT, f"transports did not come back: {exc}") from None
-        return self._transition(Event.CLEAR)
+            job = await self.preflight.prepare(self.settings, source)
+        except JobError as exc:
+            raise job_error(exc) from None
+        except PreflightCancelled:
+            raise RpcError(ErrorCode.BUSY, f"loading {source.name} was cancelled (a newer load, a stop or "
+                           "shutdown)") from None
+        finally:
+            self.loading = False
+            self._changed()
+        view: JobView = await self._core_call("begin", job)
+        return view
 
     async def _load(self, params: BaseModel, conn: Connection) -> m.JobInfo:
         assert isinstance(params, m.LoadParams)
-        if self.machine.loading:
-            raise RpcError(ErrorCode.BUSY, "another program is being loaded")
+        if self.preflight.cancel():  # a newer load replaces the one being read
+            log.info("load: the preflight under way was cancelled for %s", params.path or "an inline program")
+            await asyncio.sleep(0)  # let the cancelled load reply first
         name = params.name or (os.path.basename(params.path) if params.path else "inline")
-        path = checked_program(params.path, program_dirs(self.settings.server.program_dirs, self.source)) \
-            if params.path is not None else None
-        source = JobSource(name=name, path=path, text=params.program)
-        try:
-            job = await self.machine.load(source)
-        except IllegalTransition as exc:
-            raise _illegal(exc) from None
-        except WireBudgetExceeded as exc:
-            raise self._over_budget(exc) from None
-        except JobError as exc:
-            data: dict[str, Any] = {**exc.data, **({"line": exc.line} if exc.line is not None else {})}
-            raise RpcError(ErrorCode.JOB_ERROR, str(exc), data or None) from None
-        self._inline = (job, params.program, False) if params.program is not None else None
-        log.info("loaded %s (%.1f s)", job.name, job.duration_s)
-        return m.JobInfo(name=job.name, duration_s=job.duration_s, summary=job.summary())
+        path = checked_program(params.path, program_dirs(self.settings.server.program_dirs, self.source),
+                               self.settings.server.max_program_bytes) if params.path is not None else None
+        view = await self._prepare_and_begin(JobSource(name=name, path=path, text=params.program))
+        self._inline = (view.id, params.program, False) if params.program is not None else None
+        log.info("loaded %s (%.1f s)", view.name, view.duration_s)
+        return m.JobInfo(name=view.name, duration_s=view.duration_s, summary=view.summary)
 
     async def _set(self, params: BaseModel, conn: Connection) -> m.SetResult:
         assert isinstance(params, m.SetParams)
         if params.path == "speed_factor":
             if not isinstance(params.value, int | float) or isinstance(params.value, bool):
                 raise RpcError(ErrorCode.INVALID_PARAMS, "speed_factor must be a number", {"field": "value"})
-            try:
-                effective = self.machine.planner.set_speed(float(params.value))
-            except JobError as exc:
-                raise RpcError(ErrorCode.INVALID_PARAMS, str(exc), {"field": "value"}) from None
+            effective = await self._core_call("speed", float(params.value))
             return m.SetResult(path=params.path, value=effective)
         try:
             new = with_value(self.settings, params.path, params.value)
@@ -488,10 +612,6 @@ class Service:
         sub.cancel()
         return m.Empty()
 
-    def _over_budget(self, exc: WireBudgetExceeded) -> RpcError:
-        return RpcError(ErrorCode.INVALID_SETTINGS, str(exc),
-                        {"file": self.source, "errors": [{"field": "loop.rate_hz", "message": str(exc)}]})
-
     async def _inject(self, params: BaseModel, conn: Connection) -> InjectResult:
         assert isinstance(params, InjectParams) and self.simulators is not None
         try:
@@ -507,43 +627,13 @@ class Service:
         return FaultsResult(transports=self.simulators.faults())
 
     async def _schema(self, params: BaseModel, conn: Connection) -> m.SchemaResult:
-        # Building it takes ~10 ms, 2.5 ticks at 250 Hz: once per set of routes, not once per request (a client
-        # asking in a loop would otherwise cost the motion loop its ticks).
+        # Building it takes ~10 ms: once per set of routes, not once per request.
         if self._schema_cache is None or self._schema_cache[0] is not self.routes:
             self._schema_cache = (self.routes, m.schema_of({name: route.spec for name, route in self.routes.items()}))
         return self._schema_cache[1]
 
 
-def _transport_status(transport: Transport) -> m.TransportStatus:
-    budget = transport.wire_budget()
-    return m.TransportStatus(name=transport.name, kind=transport.kind, state=transport.state.value,
-                             reason=transport.reason, max_rate_hz=budget.max_rate_hz if budget else None,
-                             wire_budget=budget.detail if budget else None)
-
-
-def _spin(settings: Settings) -> float | None:
-    spin = settings.loop.spin_us
-    return None if spin == "auto" else spin
-
-
-def _client_events(state: State) -> list[Event]:
-    return [e for e in allowed_events(state) if e is not Event.FINISHED and e is not Event.FAULT]
-
-
-def _illegal(exc: IllegalTransition) -> RpcError:
-    return RpcError(ErrorCode.ILLEGAL_TRANSITION,
-                    f"cannot {exc.event.value} while {exc.state.value}; allowed here: "
-                    f"{', '.join(e.value for e in _client_events(exc.state))}",
-                    {"state": exc.state.value, "event": exc.event.value,
-                     "allowed": [e.value for e in _client_events(exc.state)]})
-
-
-def _planner_handler(handler: Callable[[BaseModel], Awaitable[BaseModel]]
-                     ) -> Callable[[BaseModel, Connection], Awaitable[BaseModel]]:
-    async def route(params: BaseModel, conn: Connection) -> BaseModel:
-        try:
-            return await handler(params)
-        except JobError as exc:
-            raise RpcError(ErrorCode.JOB_ERROR, str(exc), exc.data or None) from None
-
-    return route
+def _shadow_planner(settings: Settings) -> Planner:
+    """A planner built from the settings on this side, for what it declares (methods, topics): it never runs."""
+    cls = planner_class(settings.planner.kind)
+    return cls(cls.Options.model_validate(settings.planner.options), axis_spec(settings))

@@ -40,6 +40,13 @@ class LoopSection(Model):
         "auto", json_schema_extra=LIVE,
         description="wake this long before each deadline (at most half a period) and poll the event loop until "
         "it; 'auto' learns it from how late this machine wakes. Costs CPU, keeps serving clients")
+    idle_rate_hz: float = Field(25.0, ge=5.0, le=1000.0, json_schema_extra=LIVE,
+                                description="tick rate while nothing moves (no spin); any command brings back "
+                                "rate_hz at once. Must keep each link's watchdog fed (the relay's watchdog_ms)")
+    realtime_priority: int = Field(0, ge=0, le=99, json_schema_extra=RESTART,
+                                   description="run the real-time core SCHED_FIFO at this priority with its memory "
+                                   "locked (needs CAP_SYS_NICE and CAP_IPC_LOCK, as the unit's realtime.conf "
+                                   "grants); 0: ordinary scheduling")
 
 
 class ServerSection(Model):
@@ -61,6 +68,8 @@ class ServerSection(Model):
     request_burst: int = Field(2000, ge=1, le=1_000_000, json_schema_extra=LIVE)
     socket_group: str | None = Field(None, json_schema_extra=RESTART,
                                      description="group of the socket the daemon binds itself (mode 0660)")
+    max_program_bytes: int = Field(512 << 20, ge=1024, le=1 << 40, json_schema_extra=LIVE,
+                                   description="largest program file `load` accepts, checked before any of it is read")
     program_dirs: list[str] = Field(default_factory=list, json_schema_extra=LIVE,
                                     description="folders `load` may read programs from (relative to the settings "
                                     "file); empty: the settings file's own folder")

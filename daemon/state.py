@@ -22,7 +22,8 @@ TRANSITIONS: dict[tuple[State, Event], State] = {
     (S.IDLE, E.ESTOP): S.ESTOP,
     (S.IDLE, E.FAULT): S.FAULT,
     (S.READY, E.LOAD): S.READY,
-    (S.READY, E.START): S.RUNNING,
+    (S.READY, E.START): S.RUNNING,  # from the job's start, whatever was done before a fault
+    (S.READY, E.RESUME): S.RUNNING,  # from where the job stopped (or from its journal)
     (S.READY, E.STOP): S.IDLE,
     (S.READY, E.ESTOP): S.ESTOP,
     (S.READY, E.FAULT): S.FAULT,

@@ -47,7 +47,8 @@ class EstopParams(Message):
 
 
 class ResumeParams(Message):
-    from_journal: bool = Field(False, description="continue an interrupted job from its journal")
+    from_journal: bool = Field(False, description="continue an interrupted job from its journal (plain resume in "
+                               "ready does the same for it)")
 
 
 # ----- jobs ----------------------------------------------------------------------------------------------------
@@ -91,6 +92,8 @@ class LoopStats(Result):
     event_loop: str
     wake_p99_us: float = Field(0.0, description="p99 of how late the timer wakes the loop after it was armed")
     spin_us: float = Field(0.0, description="how early before each deadline the loop wakes and polls")
+    resting: bool = Field(False, description="nothing moves: the loop ticks at loop.idle_rate_hz (period_us) "
+                          "without spinning, until the next command")
 
 
 class JobStatus(Result):
@@ -219,9 +222,11 @@ METHODS: dict[str, MethodSpec] = {
     "ping": MethodSpec(NoParams, PingResult, "read", "answer at once (latency check)"),
     "status": MethodSpec(NoParams, StatusResult, "read", "state, job progress, loop timing, axes, transports"),
     "load": MethodSpec(LoadParams, JobInfo, "control", "load a program; the machine becomes ready"),
-    "start": MethodSpec(NoParams, TransitionResult, "control", "run the loaded job"),
+    "start": MethodSpec(NoParams, TransitionResult, "control", "run the loaded job from its start"),
     "pause": MethodSpec(NoParams, TransitionResult, "control", "decelerate along the path and hold"),
-    "resume": MethodSpec(ResumeParams, TransitionResult, "control", "continue forward"),
+    "resume": MethodSpec(ResumeParams, TransitionResult, "control",
+                         "continue forward from where the job stopped (paused, reversing, or ready after a fault "
+                         "and clear, or after a crash: from its journal)"),
     "reverse": MethodSpec(NoParams, TransitionResult, "control", "retrace the executed path backwards"),
     "stop": MethodSpec(NoParams, TransitionResult, "control", "decelerate and end the job"),
     "estop": MethodSpec(EstopParams, TransitionResult, "control", "stop at once; latched until clear"),

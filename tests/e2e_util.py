@@ -72,6 +72,20 @@ class Daemon:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def child(self, module: str) -> int:
+        """The pid of tetherd's child process running ``python -m MODULE`` (the core, the preflight worker)."""
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid == self.pid and module.encode() in argv:
+                return int(entry.name)
+        raise AssertionError(f"tetherd {self.pid} has no child running {module}")
+
     def stderr(self) -> str:
         if not self.stderr_file.closed:  # closed at teardown, and a teardown failure's report still reads it
             self.stderr_file.flush()

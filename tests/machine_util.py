@@ -55,7 +55,7 @@ class Driver:
                                        skipped=0))
 
     def load(self, program: str, name: str = "test") -> None:
-        asyncio.run(self.machine.load(JobSource(name=name, text=program)))
+        self.machine.begin(self.machine.planner.prepare(JobSource(name=name, text=program)))
 
     def written(self) -> list[float]:
         """What the sim transports hold as their last setpoint, per axis (what reached the devices)."""

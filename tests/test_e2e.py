@@ -14,6 +14,7 @@ import signal
 import socket
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -832,25 +833,44 @@ def test_editing_the_settings_file_reloads_it(tetherd: StartDaemon) -> None:
 # ----- 10-12: process lifecycle ------------------------------------------------------------------------------
 
 
-def test_sigterm_during_a_job_stops_it_and_exits_cleanly(tetherd: StartDaemon) -> None:
-    daemon = tetherd()
+def test_sigterm_during_a_job_pauses_it_and_the_next_tetherd_resumes_it(tetherd: StartDaemon,
+                                                                        tmp_path: Path) -> None:
+    """`systemctl restart` or a UPS-triggered shutdown mid-print loses nothing: the job pauses on its path,
+    its journal stays, and the next tetherd offers it to `resume`."""
+    from tests.test_gcode_journal import journaled_printer, spiral
 
-    async def body() -> None:
+    (tmp_path / "spiral.gcode").write_text(spiral()[0], encoding="utf-8")
+    settings = journaled_printer(tmp_path)
+    daemon = tetherd(config_text=settings)
+
+    async def first() -> None:
         async with await Client.connect(daemon.socket_path) as client:
-            await start_job(client, long_program("interrupted"), "interrupted")
-            st = await running_with_progress(client, 0.05)
-            assert any(velocities(st))
+            await client.call("load", {"path": str(tmp_path / "spiral.gcode")})
+            await client.call("start")
+            await running_with_progress(client, 0.1)
             daemon.exit_expected = True
             daemon.send_signal(signal.SIGTERM)
             rc = await asyncio.to_thread(daemon.wait_exit, 15)
-        log = daemon.stderr()
-        assert rc == 0, log
-        assert not os.path.exists(daemon.socket_path), "the socket file was left behind"
-        assert "stopping: running" in log, log
-        assert "job interrupted ended" in log, f"the job was not brought to a controlled stop:\n{log}"
-        assert "e-stop" not in log and "Traceback" not in log, log
+            assert rc == 0, daemon.stderr()
 
-    run(body())
+    run(first())
+    log = daemon.stderr()
+    assert not os.path.exists(daemon.socket_path), "the socket file was left behind"
+    assert "pause: running -> paused" in log, f"the job was not paused on its path:\n{log}"
+    assert "e-stop" not in log and "Traceback" not in log, log
+    assert (tmp_path / "journal").exists(), "the journal was deleted"
+
+    again = tetherd(config_text=settings)
+
+    async def second() -> None:
+        async with await Client.connect(again.socket_path) as client:
+            st = await status(client)
+            assert st["state"] == "ready" and st["interrupted"] and "spiral" in st["interrupted"], st
+            await client.call("resume")
+            st = await wait_state(client, "running")
+            assert st["job"]["progress"] > 0.05  # continued, not from the start
+
+    run(second())
 
 
 def test_stale_socket_file_is_replaced(tetherd: StartDaemon) -> None:

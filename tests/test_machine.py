@@ -44,10 +44,38 @@ def test_a_vanished_device_faults_brakes_and_keeps_the_job() -> None:
     assert machine.limiter.at_rest
     asyncio.run(machine.recover_transports())
     assert machine.fire(Event.CLEAR)[1] is State.READY  # the job survived the fault
-    machine.fire(Event.START)
+    machine.fire(Event.RESUME)
     before = driver.written()
     driver.tick(50)
     assert driver.written() != before  # and runs again
+
+
+def _fault_and_clear(driver: Driver) -> None:
+    machine = driver.machine
+    sim(driver).vanish("cable unplugged")
+    driver.tick(300)
+    asyncio.run(machine.recover_transports())
+    assert machine.fire(Event.CLEAR)[1] is State.READY
+
+
+def test_in_ready_after_a_fault_resume_continues_and_start_runs_from_the_start() -> None:
+    driver = running()
+    machine = driver.machine
+    whole = machine.planner.progress()[1]
+    driver.tick(1500)  # a few waypoints done
+    _fault_and_clear(driver)
+    rest = machine.planner.progress()[1]
+    assert rest < whole - 2.0  # the planner rejoined the rest of the job
+    machine.fire(Event.RESUME)
+    driver.tick(10)
+    assert machine.planner.progress()[1] == rest  # what was done stays done
+
+    _fault_and_clear(driver)
+    machine.fire(Event.START)
+    reached, duration, _ = machine.planner.progress()
+    assert reached == 0.0 and duration > rest + 2.0  # the whole job again, from its first move
+    driver.tick(10)
+    assert machine.state.state is State.RUNNING
 
 
 def test_a_planner_error_is_a_fault_not_a_crash(monkeypatch: pytest.MonkeyPatch) -> None:

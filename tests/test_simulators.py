@@ -85,7 +85,7 @@ def test_machine_refuses_a_load_and_a_start_the_wire_cannot_carry() -> None:
     with pytest.raises(WireBudgetExceeded,
                        match=r"loop.rate_hz 1000 Hz is more than the wire carries: transport winches carries at "
                              r"most 301 Hz \(500 kbit/s; feedback 990 frames/s"):
-        asyncio.run(machine.load(JobSource(name="j", text=short_program())))
+        machine.begin(machine.planner.prepare(JobSource(name="j", text=short_program())))
     with pytest.raises(WireBudgetExceeded):
         machine.check_wire_budget()  # what start checks too
     machine.rate_hz = 250.0
@@ -94,7 +94,7 @@ def test_machine_refuses_a_load_and_a_start_the_wire_cannot_carry() -> None:
 
 def test_start_is_refused_when_the_rate_was_raised_past_the_budget() -> None:
     machine = Machine(load_settings(PRINTER9_CAN))
-    asyncio.run(machine.load(JobSource(name="j", text=short_program())))
+    machine.begin(machine.planner.prepare(JobSource(name="j", text=short_program())))
     machine.rate_hz = 800.0  # as a reload of loop.rate_hz leaves it
     with pytest.raises(WireBudgetExceeded, match=r"loop\.rate_hz 800 Hz .* at most 713 Hz"):
         machine.fire(Event.START)

@@ -1,0 +1,97 @@
+"""Start one of tetherd's own helper processes (the real-time core, the preflight worker) with a channel to it."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import signal
+import socket
+import sys
+from typing import Protocol
+
+from tether.daemon.channel import Channel
+
+
+class ProcessLike(Protocol):
+    @property
+    def returncode(self) -> int | None: ...
+
+    async def wait(self) -> int: ...
+
+
+class ChildProcess(Protocol):
+    """What tetherd needs of a child: its channel, its exit, a way to end it."""
+
+    @property
+    def channel(self) -> Channel: ...
+
+    @property
+    def process(self) -> ProcessLike: ...
+
+    @property
+    def pid(self) -> int: ...
+
+    def exit_reason(self) -> str: ...
+
+    def kill(self) -> None: ...
+
+    async def stop(self, timeout_s: float) -> None: ...
+
+
+class Child:
+    """A child process running ``python -m MODULE FD ...`` and the channel over that socket."""
+
+    def __init__(self, process: asyncio.subprocess.Process, channel: Channel) -> None:
+        self.process = process
+        self.channel = channel
+
+    @classmethod
+    async def start(cls, module: str, *args: str) -> Child:
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            process = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", module, str(theirs.fileno()), *args,
+                pass_fds=(theirs.fileno(),), stdin=asyncio.subprocess.DEVNULL)
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()
+        return cls(process, await Channel.over(ours))
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def exit_reason(self) -> str:
+        code = self.process.returncode
+        if code is None:
+            return "it is still running"
+        if code < 0:
+            return f"it was killed by {signal.Signals(-code).name}"
+        return f"it exited with status {code}"
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            self.process.kill()
+        self.channel.close()
+
+    async def stop(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for the child to exit by itself, then kill it."""
+        try:
+            await asyncio.wait_for(self.process.wait(), timeout_s)
+        except TimeoutError:
+            self.kill()
+            await self.process.wait()
+        self.channel.close()
+
+
+def become_child() -> None:
+    """In a child: die with tetherd (the kernel kills it when its parent exits), and leave signals to tetherd,
+    which stops in a controlled way first (a Ctrl-C or systemd's SIGTERM to the whole group must not cut a child
+    short)."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -1,0 +1,233 @@
+"""The real-time core in its own process, as a user meets it: a core that crashes, a core that stalls, preflight
+that can be cancelled, programs over their size cap, an idle machine that rests, the realtime option."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.e2e_util import (
+    Daemon,
+    StartDaemon,
+    allowing_programs,
+    long_program,
+    run,
+    status,
+    until,
+    wait_state,
+)
+from tests.machine_util import EXAMPLES
+from tests.notify_util import FakeSystemd
+from tests.shared import GCODE
+from tether.protocol.client import Client
+from tether.protocol.errors import ErrorCode, RpcError
+
+CORE = "tether.daemon.core"
+WORKER = "tether.daemon.worker"
+BENCHY = GCODE / "benchy_prusaslicer.gcode"
+
+pytestmark = pytest.mark.slow
+
+
+def printer9_gcode(*folders: Path) -> str:
+    return allowing_programs((EXAMPLES / "printer9.toml").read_text(encoding="utf-8"), *folders)
+
+
+def test_the_core_runs_in_a_process_of_its_own(tetherd: StartDaemon) -> None:
+    daemon = tetherd()
+    core = daemon.child(CORE)
+    assert core != daemon.pid
+    assert daemon.child(WORKER) not in (core, daemon.pid)  # preflight runs apart from both
+
+
+def test_a_core_that_crashes_faults_the_machine_says_why_and_keeps_the_job(tetherd: StartDaemon) -> None:
+    daemon = tetherd()
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            await client.call("load", {"program": long_program("crash", swings=40), "name": "crash"})
+            await client.call("start")
+            await asyncio.sleep(1.5)  # long enough for the journal to hold the job's progress
+            assert (await status(client))["state"] == "running"
+            old = daemon.child(CORE)
+            os.kill(old, signal.SIGKILL)
+            st = await until(lambda: status(client), lambda s: s["state"] == "fault", timeout=20,
+                             what="the machine to fault")
+            assert "real-time core stopped" in st["reason"] and "SIGKILL" in st["reason"], st["reason"]
+            assert daemon.child(CORE) != old
+            # Nothing moves: the new core holds the axes where the devices stopped them.
+            first = [a["feedback"] for a in st["axes"]]
+            await asyncio.sleep(0.3)
+            assert [a["feedback"] for a in (await status(client))["axes"]] == first
+            # The interrupted job is offered from the journal, as after a power loss.
+            assert st["interrupted"] is not None and "crash" in st["interrupted"]
+            await client.call("clear")
+            await client.call("resume", {"from_journal": True})
+            await wait_state(client, "running")
+
+    run(body(), timeout=60)
+    assert daemon.wait_for_log(r"real-time core stopped: it was killed by SIGKILL")
+
+
+def test_a_stalled_core_stops_the_watchdog_while_clients_are_still_served(tetherd: StartDaemon,
+                                                                          tmp_path: Path) -> None:
+    fake = FakeSystemd.bind(tmp_path)
+    try:
+        daemon = tetherd(env={"NOTIFY_SOCKET": fake.path, "WATCHDOG_USEC": "200000"})
+        fake.wait_for("READY", since=0)
+        time.sleep(0.5)
+        core = daemon.child(CORE)
+
+        async def body() -> None:
+            async with await Client.connect(daemon.socket_path) as client:
+                os.kill(core, signal.SIGSTOP)
+                frozen = time.monotonic()
+                try:
+                    for _ in range(8):  # the soft side answers while the core is frozen
+                        assert "monotonic_s" in await client.call("ping", timeout=1.0)
+                        await asyncio.sleep(0.1)
+                finally:
+                    thawed = time.monotonic()
+                    os.kill(core, signal.SIGCONT)
+                assert fake.pings_between(frozen + 0.15, thawed) == []
+                await asyncio.sleep(0.6)
+                assert fake.pings_between(thawed, time.monotonic()), "pings did not resume after the stall"
+
+        run(body())
+    finally:
+        fake.close()
+
+
+def test_a_program_over_the_size_cap_is_refused_before_any_of_it_is_read(tetherd: StartDaemon,
+                                                                         tmp_path: Path) -> None:
+    programs = tmp_path / "programs"
+    programs.mkdir()
+    huge = programs / "huge.gcode"
+    with huge.open("wb") as f:
+        f.truncate(10 << 30)  # 10 GiB, sparse
+    daemon = tetherd(config_text=printer9_gcode(programs))
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            started = time.monotonic()
+            with pytest.raises(RpcError) as caught:
+                await client.call("load", {"path": str(huge)})
+            assert time.monotonic() - started < 1.0  # refused from its size, not after reading it
+            assert caught.value.code == ErrorCode.JOB_ERROR
+            assert "10.0 GiB" in caught.value.message and "server.max_program_bytes" in caught.value.message
+            st = await status(client)
+            assert st["state"] == "idle" and not st["planner"]["loading"]
+
+    run(body())
+
+
+def test_a_new_load_or_a_stop_cancels_a_preflight_under_way(tetherd: StartDaemon, tmp_path: Path) -> None:
+    daemon = tetherd(config_text=printer9_gcode(GCODE, tmp_path))
+    small = tmp_path / "small.gcode"
+    small.write_text("G1 X10 F600\nG1 X0\n", encoding="utf-8")
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as a, await Client.connect(daemon.socket_path) as b:
+            first = asyncio.ensure_future(a.call("load", {"path": str(BENCHY)}, timeout=60))
+            await until(lambda: status(b), lambda s: s["planner"]["loading"], timeout=10, what="the preflight")
+            worker = daemon.child(WORKER)
+            info = await b.call("load", {"path": str(small)})  # replaces the benchy's preflight
+            assert info["name"] == "small.gcode"
+            with pytest.raises(RpcError) as caught:
+                await first
+            assert caught.value.code == ErrorCode.BUSY and "cancelled" in caught.value.message
+            assert (await status(b))["job"]["name"] == "small.gcode"
+            assert worker != daemon.child(WORKER)  # the cancelled preflight's process was ended
+
+            await b.call("stop")  # ready -> idle
+            slow = asyncio.ensure_future(a.call("load", {"path": str(BENCHY)}, timeout=60))
+            await until(lambda: status(b), lambda s: s["planner"]["loading"], timeout=10, what="the preflight")
+            reply = await b.call("stop")
+            assert reply["state"] == "idle"
+            with pytest.raises(RpcError, match="cancelled"):
+                await slow
+            st = await status(b)
+            assert st["job"] is None and not st["planner"]["loading"]
+
+    run(body(), timeout=90)
+
+
+def test_sigterm_during_a_preflight_exits_within_two_seconds(tetherd: StartDaemon) -> None:
+    daemon = tetherd(config_text=printer9_gcode(GCODE))
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            loading = asyncio.ensure_future(client.call("load", {"path": str(BENCHY)}, timeout=60))
+            await until(lambda: status(client), lambda s: s["planner"]["loading"], timeout=10, what="the preflight")
+            daemon.exit_expected = True
+            started = time.monotonic()
+            daemon.send_signal(signal.SIGTERM)
+            code = await asyncio.to_thread(daemon.wait_exit, 10.0)
+            assert code == 0
+            assert time.monotonic() - started < 2.0
+            loading.cancel()
+
+    run(body())
+
+
+def test_an_idle_machine_rests_and_any_command_wakes_it(tetherd: StartDaemon) -> None:
+    daemon = tetherd()
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            st = await until(lambda: status(client), lambda s: s["loop"]["resting"], timeout=10,
+                             what="the loop to rest")
+            idle_rate = 25.0  # loop.idle_rate_hz's default
+            assert st["loop"]["period_us"] == pytest.approx(1e6 / idle_rate)
+            await client.call("load", {"program": long_program("wake"), "name": "wake"})
+            await client.call("start")
+            st = await status(client)
+            assert not st["loop"]["resting"] and st["loop"]["period_us"] == pytest.approx(1e6 / 250)
+            await client.call("stop")
+            await until(lambda: status(client), lambda s: s["state"] == "idle" and s["loop"]["resting"],
+                        timeout=10, what="the loop to rest again")
+
+    run(body())
+
+
+def test_a_subscriber_keeps_a_resting_loop_at_its_rate(tetherd: StartDaemon) -> None:
+    daemon = tetherd()
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            sub = await client.subscribe(["setpoints"], 100)
+            ticks = []
+            async for note in sub:
+                ticks.append(note.sample["tick"])
+                if len(ticks) == 60:
+                    break
+            await sub.close()
+            assert len(set(ticks)) == len(ticks), "a tick was sent twice"
+            st = await status(client)
+            assert st["loop"]["period_us"] <= 1e6 / 100 + 1
+
+    run(body())
+
+
+def _fifo(pid: int) -> bool:
+    return os.sched_getscheduler(pid) == os.SCHED_FIFO
+
+
+def test_the_realtime_option_runs_the_core_and_only_the_core_fifo(tetherd: StartDaemon) -> None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError:
+        pytest.skip("this user may not use SCHED_FIFO (needs CAP_SYS_NICE or an RLIMIT_RTPRIO)")
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    text = (EXAMPLES / "printer9.toml").read_text(encoding="utf-8").replace(
+        "rate_hz = 250", "rate_hz = 250\nrealtime_priority = 20", 1)
+    daemon: Daemon = tetherd(config_text=text)
+    assert _fifo(daemon.child(CORE))
+    assert os.sched_getparam(daemon.child(CORE)).sched_priority == 20
+    assert not _fifo(daemon.pid) and not _fifo(daemon.child(WORKER))
+    assert daemon.wait_for_log(r"real-time core: SCHED_FIFO 20, memory locked")
