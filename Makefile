@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOCKET ?= $(CURDIR)/.demo/tether.sock
 
-.PHONY: web demo demo-spider demo-lidar demo-drone test bench lint clean firmware-test firmware install fuzz check-units
+.PHONY: web demo demo-spider demo-lidar demo-drone test test-loaded bench bench-smoke lint clean firmware-test firmware install fuzz check-units
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
@@ -48,6 +48,11 @@ test: $(STAMP) firmware-test web
 		echo "make test: no Chromium on this machine: the browser tests (tests/browser) will be SKIPPED"
 	$(BIN)/python -m pytest -q
 
+# The end-to-end and hardware-in-loop tests again, with two CPU hogs at nice 0 keeping both cores busy.
+LOADED_TESTS = tests/test_core.py tests/test_e2e.py tests/test_gcode_e2e.py tests/test_gcode_journal.py tests/hil
+test-loaded: $(STAMP) web
+	$(BIN)/python -m tests.hogs -n 2 -- $(BIN)/python -m pytest -q -p no:cacheprovider $(LOADED_TESTS)
+
 # The Arduino relay's portable C++ core, built and tested on the host against the shared vectors.
 CXX ?= g++
 RELAY := firmware/arduino_relay
@@ -70,6 +75,7 @@ check-units: $(STAMP)
 	systemd/check-units
 
 bench: $(STAMP)
+	$(BIN)/python -m bench.isolation
 	$(BIN)/python -m bench.loop
 	$(BIN)/python -m bench.socket
 	$(BIN)/python -m bench.wire
@@ -78,6 +84,10 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.planners
 	$(BIN)/python -m bench.physics
 	$(BIN)/python -m bench.web
+
+# Each benchmark that has a tiny size, at that size: a broken benchmark is caught as it breaks (CI runs this).
+bench-smoke: $(STAMP)
+	$(BIN)/python -m bench.isolation --smoke
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 TYPECHECK := build/typecheck

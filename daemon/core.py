@@ -197,6 +197,10 @@ class Core:
             except RpcError as exc:
                 self._reply(request_id, False, (int(exc.code), exc.message, exc.data))
                 continue
+            except Exception as exc:  # a bug in a command must not take the core down: say it, keep ticking
+                log.exception("core command %s failed", name)
+                self._reply(request_id, False, (int(ErrorCode.INTERNAL_ERROR), f"internal error: {exc}", None))
+                continue
             if asyncio.iscoroutine(result):
                 task = asyncio.get_running_loop().create_task(self._finish(request_id, result))
                 self._tasks.add(task)
@@ -280,6 +284,8 @@ class Core:
             machine.planner.restore(job, machine.limiter.position, record)
         except JobError as exc:
             raise RpcError(ErrorCode.JOB_ERROR, str(exc)) from None
+        except (KeyError, TypeError, ValueError, ArithmeticError) as exc:  # a record that does not fit the job
+            raise RpcError(ErrorCode.JOB_ERROR, f"the journal record does not fit the job: {exc!r}") from None
         return self._fire(Event.RESUME)
 
     def _topics(self, periods: dict[str, float], wanted_hz: float) -> None:

@@ -22,6 +22,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
 log = logging.getLogger(__name__)
 
 MAGIC = "tether-journal 1"
@@ -139,3 +141,34 @@ class Journal:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+class JobRef(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    name: str
+    path: str
+
+
+class Record(BaseModel):
+    """A journal record as tetherd writes it. One that does not fit (a hand edit, another version's) is set
+    aside, never acted on."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    machine: str
+    job: JobRef
+    state: str
+    reason: str | None = None
+    written_at: float = Field(allow_inf_nan=False)
+    planner: dict[str, Any]
+
+
+def checked_record(raw: dict[str, Any]) -> Record:
+    """``raw`` as a Record; JournalError naming the first field that is wrong."""
+    try:
+        return Record.model_validate(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(part) for part in first["loc"]) or "the record"
+        raise JournalError(f"record field {field}: {first['msg']}") from None

@@ -25,7 +25,7 @@ from watchfiles import awatch
 
 from tether.daemon.core import client_events, illegal, job_error
 from tether.daemon.corelink import CoreGone, CoreLink, Launch, spawn_core
-from tether.daemon.journal import Journal, JournalError, default_path
+from tether.daemon.journal import Journal, JournalError, checked_record, default_path
 from tether.daemon.machine import axis_spec
 from tether.daemon.notify import Notifier, Watchdog, watchdog_interval_ns
 from tether.daemon.plugins import planner_class
@@ -74,8 +74,7 @@ class Service:
         self._stopping = asyncio.Event()
         self._core_failed: asyncio.Future[str] | None = None
         self._core_started = 0.0
-        journal = settings.journal.path
-        self.journal = Journal(Path(journal) if journal else default_path(settings.machine.name))
+        self.journal = _journal_of(settings)
         self.interrupted: dict[str, Any] | None = None  # the journal record of a job a crash interrupted
         self._interrupted_job: int | None = None  # its JobView id in the core
         self.interrupted_error: str | None = None
@@ -135,10 +134,11 @@ class Service:
             await self._interruptible(self._load_interrupted())
             if self._stopping.is_set():
                 return
-            await self.server.start(sock)
-            loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(self._reload_logged("SIGHUP")))
             if watch and os.path.exists(self.source):
                 tasks.append(loop.create_task(self._watch_settings(), name="settings-watch"))
+                await asyncio.sleep(0)  # its set-up (imports of a few hundred ms) runs before any client is served
+            await self.server.start(sock)
+            loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(self._reload_logged("SIGHUP")))
             log.info("tetherd ready: %s, %d axes, %g Hz (core pid %s)", self.settings.machine.name,
                      len(self.settings.axes), self.settings.loop.rate_hz, self.core.pid)
             self.notifier.ready(self._status_line())
@@ -222,39 +222,52 @@ class Service:
 
     async def _load_interrupted(self) -> None:
         """A record left in the journal is a job a crash or power loss interrupted: load it (ready), so that
-        `resume --from-journal` continues it where it was."""
+        `resume` continues it where it was. The record gets the checks a `load` gets (its path among the
+        program folders, a regular file within the size cap, the preflight); one that fails them is set aside
+        with the reason, and nothing moves."""
         try:
-            record = self.journal.read()
+            raw = self.journal.read()
+            if raw is None:
+                return
+            record = checked_record(raw)
         except JournalError as exc:
             self.interrupted_error = f"the journal could not be used: {exc}"
+            self._changed()
             self.journal.set_aside(str(exc))
             return
-        if record is None:
-            return
-        machine = record.get("machine", self.settings.machine.name)
-        if machine != self.settings.machine.name:
+        if record.machine != self.settings.machine.name:
             # Another machine's interrupted job (a journal path two settings files share): kept for that machine.
-            aside = self.journal.set_aside(f"it is machine {machine!r}'s, this is {self.settings.machine.name!r}")
-            self.interrupted_error = (f"the journal held machine {machine!r}'s interrupted job, not this machine's; "
-                                      f"it is kept as {aside}")
+            aside = self.journal.set_aside(f"it is machine {record.machine!r}'s, this is "
+                                           f"{self.settings.machine.name!r}")
+            self.interrupted_error = (f"the journal held machine {record.machine!r}'s interrupted job, not this "
+                                      f"machine's; it is kept as {aside}")
+            self._changed()
             return
-        job, snapshot = record.get("job") or {}, record.get("planner") or {}
-        where = f"line {snapshot['line']}" if "line" in snapshot else "its last recorded point"
+        where = f"line {record.planner['line']}" if "line" in record.planner else "its last recorded point"
         try:
-            loaded = await self._prepare_and_begin(JobSource(name=str(job.get("name", "interrupted")),
-                                                             path=str(job["path"])))
-        except (JobError, KeyError, RpcError) as exc:
-            self.interrupted_error = f"the interrupted job {job.get('name')!r} cannot be loaded again: {exc}"
+            path = self._journaled_program(record.job.path)
+            loaded = await self._prepare_and_begin(JobSource(name=record.job.name, path=path))
+        except RpcError as exc:
+            self.interrupted_error = f"the interrupted job {record.job.name!r} cannot be loaded again: {exc.message}"
             log.error("%s", self.interrupted_error)
+            self.journal.set_aside(exc.message)
+            self._changed()
             return
-        if loaded.summary.get("sha256", snapshot.get("sha256")) != snapshot.get("sha256"):
-            self.interrupted_error = (f"{job['path']} has changed since it was interrupted (content hash differs); "
-                                      "`resume --from-journal` will refuse it")
+        if loaded.summary.get("sha256", record.planner.get("sha256")) != record.planner.get("sha256"):
+            self.interrupted_error = (f"{record.job.path} has changed since it was interrupted (content hash "
+                                      "differs); `resume` will refuse it")
             log.error("%s", self.interrupted_error)
-        self.interrupted, self._interrupted_job = record, loaded.id
+        self.interrupted, self._interrupted_job = record.model_dump(), loaded.id
         self._changed()
-        log.warning("job %s was interrupted at %s; it is loaded: `tetherctl resume --from-journal` continues it, "
-                    "`start` runs it from the beginning", loaded.name, where)
+        log.warning("job %s was interrupted at %s; it is loaded: `tetherctl resume` continues it, `start` runs it "
+                    "from the beginning", loaded.name, where)
+
+    def _journaled_program(self, path: str) -> str:
+        """The journal's own copy of an inline program, or a file `load` would accept."""
+        if os.path.realpath(path) == os.path.realpath(self.journal.program_path):
+            return checked_program(path, [self.journal.program_path.parent], self.settings.server.max_program_bytes)
+        return checked_program(path, program_dirs(self.settings.server.program_dirs, self.source),
+                               self.settings.server.max_program_bytes)
 
     def _journal_record(self) -> dict[str, Any] | None:
         snap = self.snapshot
@@ -415,6 +428,8 @@ class Service:
             self.planner = _shadow_planner(new)
             self.server.routes = self.routes = self._routes()
         logging.getLogger("tether").setLevel(new.logging.level)
+        if new.machine.name != self.settings.machine.name or new.journal.path != self.settings.journal.path:
+            self.journal = _journal_of(new)  # idle (checked above): no job's record is left behind
         self.server.max_frame_bytes = new.server.max_frame_bytes
         self.server.max_connections = new.server.max_connections
         self.server.access_from(new.server)
@@ -522,7 +537,14 @@ class Service:
         if record is None or job is None or job.id != self._interrupted_job:
             raise RpcError(ErrorCode.NOT_FOUND, self.interrupted_error or "no interrupted job to resume: the "
                            "journal was empty when tetherd started")
-        previous, state = await self._core_call("restore", record.get("planner") or {})
+        try:
+            previous, state = await self._core_call("restore", record.get("planner") or {})
+        except RpcError as exc:
+            if exc.code == ErrorCode.JOB_ERROR:  # the record does not fit: it never will, keep it for inspection
+                self.journal.set_aside(exc.message)
+                self.interrupted, self.interrupted_error = None, f"the journal record was set aside: {exc.message}"
+                self._changed()
+            raise
         self.interrupted = self.interrupted_error = None
         self._changed()
         return m.TransitionResult(state=state, previous=previous)
@@ -631,6 +653,11 @@ class Service:
         if self._schema_cache is None or self._schema_cache[0] is not self.routes:
             self._schema_cache = (self.routes, m.schema_of({name: route.spec for name, route in self.routes.items()}))
         return self._schema_cache[1]
+
+
+def _journal_of(settings: Settings) -> Journal:
+    path = settings.journal.path
+    return Journal(Path(path) if path else default_path(settings.machine.name))
 
 
 def _shadow_planner(settings: Settings) -> Planner:

@@ -28,7 +28,8 @@ class Model(BaseModel):
 
 
 class MachineSection(Model):
-    name: str = Field("tether", json_schema_extra=LIVE)
+    # Not live: the job journal belongs to the machine by name, and a rename mid-job would orphan it.
+    name: str = Field("tether", description="names the machine, its journal file and its status lines")
     description: str = Field("", json_schema_extra=LIVE)
 
 

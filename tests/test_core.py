@@ -231,3 +231,38 @@ def test_the_realtime_option_runs_the_core_and_only_the_core_fifo(tetherd: Start
     assert os.sched_getparam(daemon.child(CORE)).sched_priority == 20
     assert not _fifo(daemon.pid) and not _fifo(daemon.child(WORKER))
     assert daemon.wait_for_log(r"real-time core: SCHED_FIFO 20, memory locked")
+
+
+def test_a_client_pipelining_requests_does_not_cost_the_loop_its_ticks(tetherd: StartDaemon) -> None:
+    """The loop runs in the core: 2,000 status requests at once keep tetherd's soft side busy, not the ticks.
+    Compared with a window of the same length without the flood, in the same run."""
+    daemon = tetherd()
+
+    async def overruns(client: Client) -> int:
+        loop = (await status(client))["loop"]
+        return int(loop["late_ticks"] + loop["skipped_ticks"])
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            await client.call("load", {"program": long_program("flooded", swings=20), "name": "flooded"})
+            await client.call("start")
+            await asyncio.sleep(0.5)
+            before = await overruns(client)
+            await asyncio.sleep(2.0)
+            baseline = await overruns(client) - before
+
+            reader, writer = await asyncio.open_unix_connection(daemon.socket_path, limit=1 << 24)
+            frames = b"".join(b'{"jsonrpc":"2.0","id":%d,"method":"status"}\n' % i for i in range(2000))
+            before, started = await overruns(client), time.monotonic()
+            writer.write(frames)
+            for _ in range(2000):
+                await reader.readline()
+            flood_s = time.monotonic() - started
+            if flood_s < 2.0:
+                await asyncio.sleep(2.0 - flood_s)  # the same window as the baseline
+            flooded = await overruns(client) - before
+            writer.close()
+            assert (await status(client))["state"] == "running"
+        assert flooded <= 2 * baseline + 5, f"{flooded} late or skipped ticks with the flood, {baseline} without"
+
+    run(body(), timeout=90)

@@ -3,7 +3,6 @@ simulators survive reloads that leave them alone; the wire budget refuses what t
 
 from __future__ import annotations
 
-import asyncio
 import subprocess
 import sys
 
