@@ -103,11 +103,11 @@ DOCDIR ?= $(PREFIX)/share/doc/tether
 RENDER = sed -e 's|@BINDIR@|$(BINDIR)|g' -e 's|@SYSCONFDIR@|$(SYSCONFDIR)|g'
 install:
 	install -d $(DESTDIR)$(UNITDIR) $(DESTDIR)$(SYSUSERSDIR) $(DESTDIR)$(TMPFILESDIR) $(DESTDIR)$(DOCDIR)
-	install -d -m 0750 $(DESTDIR)$(SYSCONFDIR)/tether
+	install -d -m 2750 $(DESTDIR)$(SYSCONFDIR)/tether
 	for unit in tetherd.service tetherd@.service tetherd.socket; do \
 		$(RENDER) systemd/$$unit > $(DESTDIR)$(UNITDIR)/$$unit && chmod 0644 $(DESTDIR)$(UNITDIR)/$$unit; done
 	install -m 0644 systemd/sysusers.conf $(DESTDIR)$(SYSUSERSDIR)/tether.conf
-	install -m 0644 systemd/tmpfiles.conf $(DESTDIR)$(TMPFILESDIR)/tether.conf
+	$(RENDER) systemd/tmpfiles.conf > $(DESTDIR)$(TMPFILESDIR)/tether.conf && chmod 0644 $(DESTDIR)$(TMPFILESDIR)/tether.conf
 	install -m 0644 systemd/realtime.conf $(DESTDIR)$(DOCDIR)/realtime.conf
 	test -e $(DESTDIR)$(SYSCONFDIR)/tether/tether.toml || { cat examples/printer9.toml systemd/server.toml \
 		> $(DESTDIR)$(SYSCONFDIR)/tether/tether.toml && chmod 0640 $(DESTDIR)$(SYSCONFDIR)/tether/tether.toml; }

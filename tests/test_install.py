@@ -36,7 +36,7 @@ def test_files_land_where_systemd_looks_with_paths_filled_in(tmp_path: Path) -> 
         assert "@BINDIR@" not in text and "@SYSCONFDIR@" not in text
         assert "Type=notify" in text and "WatchdogSec=" in text and "RuntimeDirectoryPreserve=yes" in text
     assert (tmp_path / "usr/lib/sysusers.d/tether.conf").is_file()
-    assert (tmp_path / "usr/lib/tmpfiles.d/tether.conf").is_file()
+    assert "z /etc/tether 2750 root tether" in (tmp_path / "usr/lib/tmpfiles.d/tether.conf").read_text()
     assert (tmp_path / "usr/share/doc/tether/realtime.conf").is_file()
     example = tmp_path / "etc/tether/tether.toml"
     assert stat.S_IMODE(example.stat().st_mode) == 0o640
@@ -47,6 +47,13 @@ def test_prefix_moves_everything_but_the_settings(tmp_path: Path) -> None:
     assert "ExecStart=/usr/local/bin/tetherd" in (tmp_path / "usr/local/lib/systemd/system/tetherd.service"
                                                   ).read_text()
     assert (tmp_path / "etc/tether/tether.toml").is_file()
+
+
+def test_sysconfdir_moves_the_settings_and_their_ownership_rules(tmp_path: Path) -> None:
+    make_install(tmp_path, "SYSCONFDIR=/opt/etc")
+    assert (tmp_path / "opt/etc/tether/tether.toml").is_file()
+    rules = (tmp_path / "usr/local/lib/tmpfiles.d/tether.conf").read_text()
+    assert "z /opt/etc/tether 2750 root tether" in rules and "z /opt/etc/tether/*.toml 0640 root tether" in rules
 
 
 def test_an_existing_settings_file_is_never_overwritten(tmp_path: Path) -> None:
@@ -84,10 +91,16 @@ def test_sysusers_and_tmpfiles_create_the_user_and_folders_in_a_fresh_root(tmp_p
     assert "tether" in groups["dialout"][3].split(",")
     subprocess.run(["systemd-tmpfiles", f"--root={tmp_path}", "--create"], check=True, capture_output=True,
                    timeout=30)
-    for folder, mode in (("run/tether", 0o750), ("var/lib/tether", 0o750), ("var/lib/tether/programs", 0o2770)):
+    # The programs folder is sticky: a member of the group cannot replace another member's checked program.
+    for folder, mode in (("run/tether", 0o750), ("var/lib/tether", 0o750), ("var/lib/tether/programs", 0o3770)):
         info = (tmp_path / folder).stat()
         assert stat.S_IMODE(info.st_mode) == mode, folder
         assert str(info.st_uid) == user[2] and str(info.st_gid) == user[3], folder
+    # The service (user tether) reads its settings through the group; make install left them root:root.
+    for path, mode in (("etc/tether", 0o2750), ("etc/tether/tether.toml", 0o640)):
+        info = (tmp_path / path).stat()
+        assert stat.S_IMODE(info.st_mode) == mode, path
+        assert (info.st_uid, str(info.st_gid)) == (0, user[3]), path
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd is not installed (.ci/run installs it)")
