@@ -104,7 +104,7 @@ RENDER = sed -e 's|@BINDIR@|$(BINDIR)|g' -e 's|@SYSCONFDIR@|$(SYSCONFDIR)|g'
 install:
 	install -d $(DESTDIR)$(UNITDIR) $(DESTDIR)$(SYSUSERSDIR) $(DESTDIR)$(TMPFILESDIR) $(DESTDIR)$(DOCDIR)
 	install -d -m 2750 $(DESTDIR)$(SYSCONFDIR)/tether
-	for unit in tetherd.service tetherd@.service tetherd.socket; do \
+	for unit in tetherd.service tetherd.socket tetherd@.service tetherd@.socket; do \
 		$(RENDER) systemd/$$unit > $(DESTDIR)$(UNITDIR)/$$unit && chmod 0644 $(DESTDIR)$(UNITDIR)/$$unit; done
 	install -m 0644 systemd/sysusers.conf $(DESTDIR)$(SYSUSERSDIR)/tether.conf
 	$(RENDER) systemd/tmpfiles.conf > $(DESTDIR)$(TMPFILESDIR)/tether.conf && chmod 0644 $(DESTDIR)$(TMPFILESDIR)/tether.conf

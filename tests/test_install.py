@@ -31,7 +31,11 @@ def test_files_land_where_systemd_looks_with_paths_filled_in(tmp_path: Path) -> 
     assert "ExecStart=/opt/tether/bin/tetherd --config /etc/tether/tether.toml" in service
     assert "@" not in (units / "tetherd.socket").read_text()
     instance = (units / "tetherd@.service").read_text()
-    assert "--config /etc/tether/%i.toml --socket /run/tether/%i.sock" in instance
+    assert "ExecStart=/opt/tether/bin/tetherd --config /etc/tether/%i.toml\n" in instance
+    # Each instance gets its socket from systemd, with the group: the daemon itself may not chown (issue 15.16).
+    assert "Requires=tetherd@%i.socket" in instance and "Also=tetherd@%i.socket" in instance
+    instance_socket = (units / "tetherd@.socket").read_text()
+    assert "ListenStream=/run/tether/%i.sock" in instance_socket and "SocketGroup=tether" in instance_socket
     for text in (service, instance):
         assert "@BINDIR@" not in text and "@SYSCONFDIR@" not in text
         assert "Type=notify" in text and "WatchdogSec=" in text and "RuntimeDirectoryPreserve=yes" in text
