@@ -13,7 +13,7 @@ from pathlib import Path
 from tether.daemon.access import group_id
 from tether.daemon.activation import ActivationError, passed_socket
 from tether.daemon.logs import setup_logging
-from tether.daemon.server import SocketInUse, bind_unix_socket, lock_socket_path
+from tether.daemon.server import SocketGroupRefused, SocketInUse, bind_unix_socket, lock_socket_path
 from tether.daemon.service import Service
 from tether.daemon.settings import Settings, SettingsError, load_settings
 from tether.daemon.simulators import SimulatorHost
@@ -68,6 +68,9 @@ def _run(args: argparse.Namespace) -> int:
         except SocketInUse as exc:
             log.error("%s", exc)
             return 1
+        except SocketGroupRefused as exc:  # a setting, which a restart cannot fix
+            log.error("server.socket_group: %s", exc)
+            return 2
     try:
         if settings.loop.uvloop:
             import uvloop

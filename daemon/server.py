@@ -232,9 +232,14 @@ def lock_socket_path(path: str) -> int:
     return fd
 
 
+class SocketGroupRefused(Exception):
+    """The daemon's user may not give its socket to ``server.socket_group``: a restart cannot fix that."""
+
+
 def bind_unix_socket(path: str, mode: int = 0o660, group: int | None = None) -> socket.socket:
     """Bind ``path`` (the caller holds its lock): refuse when another daemon answers there, replace a stale
-    socket file left by a crash. ``group`` owns the socket file when given."""
+    socket file left by a crash. ``group`` owns the socket file when given. A socket that cannot be set up is
+    closed and its file removed, so a failed start leaves nothing behind."""
     if os.path.exists(path):
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
@@ -255,9 +260,28 @@ def bind_unix_socket(path: str, mode: int = 0o660, group: int | None = None) -> 
     except OSError as exc:
         sock.close()
         raise SocketInUse(f"cannot bind {path}: {exc.strerror}") from None
-    if group is not None:
-        os.chown(path, -1, group)
-    os.chmod(path, mode)
-    sock.listen(128)
+    try:
+        _set_up(sock, path, mode, group)
+    except BaseException:
+        sock.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        raise
     sock.setblocking(False)
     return sock
+
+
+def _set_up(sock: socket.socket, path: str, mode: int, group: int | None) -> None:
+    if group is not None:
+        try:
+            os.chown(path, -1, group)
+        except PermissionError as exc:
+            raise SocketGroupRefused(
+                f"uid {os.getuid()} may not give {path} to gid {group} ({exc.strerror}): the daemon's user must "
+                "be a member of that group (under systemd the socket unit's SocketGroup= sets the group instead)"
+            ) from None
+    try:
+        os.chmod(path, mode)
+        sock.listen(128)
+    except OSError as exc:
+        raise SocketInUse(f"cannot listen on {path}: {exc.strerror}") from None

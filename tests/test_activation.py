@@ -11,13 +11,16 @@ import socket
 import stat
 import subprocess
 import sys
+import tempfile
 import time
+import traceback
 from pathlib import Path
 
 import pytest
 
 from tests.e2e_util import PRINTER9, Daemon, DaemonFactory, StartDaemon, rpc_sync
 from tether.daemon.activation import FIRST_FD, ActivationError, passed_socket
+from tether.daemon.settings import load_settings
 
 pytestmark = pytest.mark.slow
 
@@ -134,3 +137,53 @@ def test_a_socket_group_that_does_not_exist_is_a_settings_error(tmp_path: Path) 
                              "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=30)
     assert result.returncode == 2
     assert "server.socket_group" in result.stderr and "no group 'no-such-group-here'" in result.stderr
+
+
+def test_a_socket_group_the_daemon_may_not_give_its_socket_to_exits_2_and_leaves_no_socket() -> None:
+    """As a user outside ``server.socket_group`` (or under a system call filter that forbids chown), tetherd exits
+    2 naming the setting, with no traceback, and removes the socket file it had bound."""
+    group = grp.getgrgid(0)  # root's group: nobody is not in it
+    if os.geteuid() != 0 and group.gr_gid in os.getgroups():
+        pytest.skip("this user is in group 0, so it may give its socket to it")
+    # Outside pytest's own temporary folders, which only root may enter: the daemon may run as nobody here.
+    folder = Path(tempfile.mkdtemp(prefix="tether-group-"))
+    try:
+        folder.chmod(0o777)
+        config = folder / "t.toml"
+        config.write_text(PRINTER9.read_text() + f'\n[server]\nsocket_group = "{group.gr_name}"\n')
+        config.chmod(0o644)
+        path = folder / "s.sock"
+        load_settings(config)  # imports its plugins here: nobody may not read this Python's own modules
+        code, stderr = _main_as_nobody(["--config", str(config), "--socket", str(path)])
+        assert code == 2, stderr
+        assert "server.socket_group" in stderr and f"gid {group.gr_gid}" in stderr and "Traceback" not in stderr
+        assert not path.exists(), "the socket file outlived the failed start"
+    finally:
+        shutil.rmtree(folder)
+
+
+def _main_as_nobody(argv: list[str]) -> tuple[int, str]:
+    """tetherd's main in a forked child, as nobody when the tests run as root; its exit code and stderr."""
+    from tether.daemon.main import main
+
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 99
+        try:
+            os.dup2(write, 2)
+            sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115 (the child exits, closing it)
+            if os.geteuid() == 0:
+                os.setgroups([])
+                os.setgid(65534)
+                os.setuid(65534)
+            code = main(argv)
+        except BaseException:
+            traceback.print_exc()
+        finally:
+            os._exit(code)
+    os.close(write)
+    with os.fdopen(read, errors="replace") as out:
+        stderr = out.read()
+    _, status = os.waitpid(pid, 0)
+    return os.waitstatus_to_exitcode(status), stderr
