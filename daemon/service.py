@@ -190,6 +190,8 @@ class Service:
         `resume --from-journal`), the socket closes, the core closes its transports and exits."""
         log.info("stopping")
         self.notifier.stopping()
+        # The core's ticks stop during shutdown; systemd still enforces WatchdogSec while the service stops.
+        keepalive = asyncio.get_running_loop().create_task(self._pet_while_stopping())
         self.preflight.cancel()
         if self.core.latest is not None and self.core.pid is not None:
             await self._come_to_rest()
@@ -202,7 +204,14 @@ class Service:
         await asyncio.gather(*tasks, return_exceptions=True)
         await self.preflight.close()
         await self.core.close()
+        keepalive.cancel()
         self.notifier.close()
+
+    async def _pet_while_stopping(self) -> None:
+        interval_ns = self.watchdog.interval_ns
+        while interval_ns is not None:
+            self.notifier.send("WATCHDOG=1")
+            await asyncio.sleep(interval_ns / 1e9)
 
     async def _come_to_rest(self) -> None:
         snap = self.snapshot

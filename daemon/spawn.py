@@ -5,8 +5,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ctypes
+import os
 import signal
 import socket
+import subprocess
 import sys
 from typing import Protocol
 
@@ -39,10 +41,42 @@ class ChildProcess(Protocol):
     async def stop(self, timeout_s: float) -> None: ...
 
 
+class Process:
+    """A child started with subprocess (whose fork and exec work inside the units' system-call filter, where
+    uvloop's spawn is refused), awaited through a pidfd on the event loop."""
+
+    def __init__(self, popen: subprocess.Popen[bytes]) -> None:
+        self._popen = popen
+        self.pid = popen.pid
+        self._exited = asyncio.get_running_loop().create_future()
+        self._pidfd = os.pidfd_open(popen.pid)
+        asyncio.get_running_loop().add_reader(self._pidfd, self._reap)
+
+    def _reap(self) -> None:
+        if self._popen.poll() is None:
+            return
+        loop = asyncio.get_running_loop()
+        loop.remove_reader(self._pidfd)
+        os.close(self._pidfd)
+        if not self._exited.done():
+            self._exited.set_result(self._popen.returncode)
+
+    @property
+    def returncode(self) -> int | None:
+        return self._popen.returncode if self._exited.done() else None
+
+    async def wait(self) -> int:
+        return await asyncio.shield(self._exited)
+
+    def kill(self) -> None:
+        if not self._exited.done():
+            self._popen.kill()
+
+
 class Child:
     """A child process running ``python -m MODULE FD ...`` and the channel over that socket."""
 
-    def __init__(self, process: asyncio.subprocess.Process, channel: Channel) -> None:
+    def __init__(self, process: Process, channel: Channel) -> None:
         self.process = process
         self.channel = channel
 
@@ -50,15 +84,14 @@ class Child:
     async def start(cls, module: str, *args: str) -> Child:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
-            process = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", module, str(theirs.fileno()), *args,
-                pass_fds=(theirs.fileno(),), stdin=asyncio.subprocess.DEVNULL)
+            popen = subprocess.Popen([sys.executable, "-m", module, str(theirs.fileno()), *args],
+                                     pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
         except BaseException:
             ours.close()
             raise
         finally:
             theirs.close()
-        return cls(process, await Channel.over(ours))
+        return cls(Process(popen), await Channel.over(ours))
 
     @property
     def pid(self) -> int:
