@@ -118,6 +118,6 @@ install:
 		$(RENDER) systemd/$$unit > $(DESTDIR)$(UNITDIR)/$$unit && chmod 0644 $(DESTDIR)$(UNITDIR)/$$unit; done
 	install -m 0644 systemd/sysusers.conf $(DESTDIR)$(SYSUSERSDIR)/tether.conf
 	$(RENDER) systemd/tmpfiles.conf > $(DESTDIR)$(TMPFILESDIR)/tether.conf && chmod 0644 $(DESTDIR)$(TMPFILESDIR)/tether.conf
-	install -m 0644 systemd/realtime.conf $(DESTDIR)$(DOCDIR)/realtime.conf
+	$(RENDER) systemd/realtime.conf > $(DESTDIR)$(DOCDIR)/realtime.conf && chmod 0644 $(DESTDIR)$(DOCDIR)/realtime.conf
 	test -e $(DESTDIR)$(SYSCONFDIR)/tether/tether.toml || { cat examples/printer9.toml systemd/server.toml \
 		> $(DESTDIR)$(SYSCONFDIR)/tether/tether.toml && chmod 0640 $(DESTDIR)$(SYSCONFDIR)/tether/tether.toml; }

@@ -162,7 +162,10 @@ def booted(root: Path, log: Path) -> Iterator[Container]:
     deps = Path(subprocess.run([sys.executable, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                                capture_output=True, text=True, check=True).stdout.strip())
     argv = ["systemd-nspawn", "--quiet", "--register=no", f"--machine=tether-test-{uuid.uuid4().hex[:8]}",
-            f"--directory={root}", "--private-network", f"--bind-ro={REPO}:{SRC}", f"--bind-ro={deps}:{DEPS}"]
+            f"--directory={root}", "--private-network", f"--bind-ro={REPO}:{SRC}", f"--bind-ro={deps}:{DEPS}",
+            # A controller's systemd may raise these limits for the realtime drop-in; nspawn's own PID 1 may
+            # not (it lacks CAP_SYS_RESOURCE), so the container starts with them.
+            "--rlimit=RTPRIO=50", "--rlimit=MEMLOCK=infinity"]
     if not Path("/run/systemd/system").is_dir():  # no systemd on the host to ask for a scope: stay in ours
         argv.append("--keep-unit")
     # basic.target: sockets, timers and paths, none of the host's services (they would only cost time).
@@ -291,6 +294,25 @@ def test_the_installed_service_runs_restarts_and_resumes_a_job(container: Contai
     assert c.sh("stat -c '%a %U:%G' /run/tether/bench.sock").stdout.strip() == "660 root:tether"
     assert json.loads(c.tetherctl("--socket", "/run/tether/bench.sock", "--json", "status").stdout
                       )["machine"] == "printer9"
+
+    # The realtime drop-in as the README says to install it (with --sim kept): only the core runs SCHED_FIFO.
+    c.sh("cp /usr/local/share/doc/tether/realtime.conf /etc/systemd/system/tetherd.service.d/")
+    realtime = next(line for line in c.sh("cat /etc/systemd/system/tetherd.service.d/realtime.conf").stdout
+                    .splitlines() if line.startswith("ExecStart=/"))
+    c.sh("printf '[Service]\\nExecStart=\\n%s\\n' " + shlex.quote(realtime.replace("/tetherd ", "/tetherd --sim ", 1))
+         + " > /etc/systemd/system/tetherd.service.d/zz-sim.conf && systemctl daemon-reload "
+         "&& systemctl restart tetherd.service")
+    c.wait_status("tetherd back with the realtime drop-in", lambda s: s["state"] in ("idle", "ready"))
+    shown = c.unit("tetherd.service", "LimitRTPRIO", "LimitMEMLOCK", "RestrictRealtime")
+    assert shown == {"LimitRTPRIO": "50", "LimitMEMLOCK": "infinity", "RestrictRealtime": "no"}, shown
+    daemon = c.sh("systemctl show -p MainPID --value tetherd.service").stdout.strip()
+    core = c.sh(f"pgrep -P {daemon} -f 'tether.daemon.core'").stdout.split()[0]
+    assert "SCHED_OTHER" in c.sh(f"chrt -p {daemon}").stdout, "the soft side must stay an ordinary process"
+    granted = [line for line in c.journal().splitlines() if "real-time core:" in line]
+    assert granted, "the core did not say what real-time scheduling it got"
+    # Where the kernel grants it (a controller; not every container), the core alone runs SCHED_FIFO 50.
+    if "SCHED_FIFO 50" in granted[-1] and "no SCHED_FIFO" not in granted[-1]:
+        assert "SCHED_FIFO" in c.sh(f"chrt -p {core}").stdout
 
     c.sh("systemctl stop tetherd@bench.service tetherd@bench.socket tetherd.service tetherd.socket")
     for unit in ("tetherd.service", "tetherd@bench.service"):
