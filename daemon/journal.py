@@ -131,7 +131,8 @@ class Journal:
     def set_aside(self, why: str) -> Path:
         """Keep an untrusted file for inspection, out of the way of the next job."""
         aside = self.path.with_name(self.path.name + ".bad")
-        os.replace(self.path, aside)
+        with contextlib.suppress(FileNotFoundError):  # already gone: nothing is left to act on
+            os.replace(self.path, aside)
         log.error("journal %s set aside as %s: %s", self.path, aside, why)
         return aside
 

@@ -19,6 +19,13 @@ from tests.e2e_util import Daemon, DaemonFactory, StartDaemon
 DAEMONS = pytest.StashKey[list[Daemon]]()
 
 
+@pytest.fixture(autouse=True)
+def _private_state(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A service run in-process keeps its job journal in the test's folder, never in the user's state folder
+    (where a later test, or the user's own tetherd, would take it for an interrupted job)."""
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path / "state"))
+
+
 def _register(node: pytest.Item | pytest.Collector, daemon: Daemon) -> None:
     node.stash.setdefault(DAEMONS, []).append(daemon)
 

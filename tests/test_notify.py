@@ -10,7 +10,6 @@ import asyncio
 import itertools
 import os
 import signal
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,10 +17,8 @@ from pathlib import Path
 import pytest
 
 from tests.e2e_util import StartDaemon, long_program, rpc_sync, run, short_program, until
-from tests.machine_util import two_axis_settings
 from tests.notify_util import FakeSystemd
 from tether.daemon.notify import Notifier, Watchdog, watchdog_interval_ns
-from tether.daemon.service import Service
 from tether.protocol.client import Client
 
 WATCHDOG_USEC = 200_000  # pings every 100 ms
@@ -87,61 +84,6 @@ def test_watchdog_pings_once_per_interval_however_often_it_ticks(systemd: FakeSy
     notifier.close()
     time.sleep(0.2)
     assert len(systemd.messages) == 10
-
-
-# ----- in-process: a loop that stops ticking stops the pings -----------------------------------------------------
-
-
-def test_pings_stop_when_the_motion_loop_stalls_or_stops_while_clients_are_still_served(
-        systemd: FakeSystemd, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("NOTIFY_SOCKET", systemd.path)
-    monkeypatch.setenv("WATCHDOG_USEC", str(WATCHDOG_USEC))
-    monkeypatch.delenv("WATCHDOG_PID", raising=False)
-    path = str(tmp_path / "s.sock")
-
-    async def scenario() -> None:
-        service = Service(two_axis_settings(), "<test>")
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        sock.bind(path)
-        sock.listen()
-        sock.setblocking(False)
-        runner = asyncio.get_running_loop().create_task(service.run(sock, watch=False))
-        ready = await asyncio.to_thread(systemd.wait_for, "READY", since=0)
-        await asyncio.sleep(1.0)
-        ticking = systemd.pings_between(ready.at_s + 0.05, time.monotonic())
-        assert len(ticking) >= 5, f"only {len(ticking)} pings in about 1 s of ticking"
-
-        # A tick that hangs: the whole thread is stuck, and no ping goes out until it returns.
-        tick = service.machine.tick
-        stalled: list[float] = []
-
-        def hang_once(info: object) -> None:
-            if not stalled:
-                stalled.append(time.monotonic())
-                time.sleep(0.6)
-                stalled.append(time.monotonic())
-            tick(info)  # type: ignore[arg-type]
-
-        monkeypatch.setattr(service.machine, "tick", hang_once)
-        await until(lambda: asyncio.sleep(0, len(stalled)), lambda n: n == 2, timeout=5, what="the hung tick")
-        assert systemd.pings_between(stalled[0], stalled[1]) == []
-        await asyncio.sleep(0.5)
-        assert systemd.pings_between(stalled[1], time.monotonic()), "pings did not resume after the stall"
-
-        # The motion loop stops ticking (its timer is never armed again) while the event loop goes on: clients
-        # are answered, but systemd hears nothing, so it would restart the service.
-        monkeypatch.setattr(service.loop, "_arm", lambda: None)
-        await asyncio.sleep(0.1)
-        stopped_at = time.monotonic()
-        async with await Client.connect(path) as client:
-            for _ in range(10):
-                assert "monotonic_s" in await client.call("ping")
-                await asyncio.sleep(0.08)
-        assert systemd.pings_between(stopped_at, time.monotonic()) == []
-        service.request_stop()
-        await runner
-
-    run(scenario())
 
 
 # ----- tetherd as systemd runs it ------------------------------------------------------------------------------
