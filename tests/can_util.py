@@ -4,6 +4,7 @@ that records every frame and decodes it with cantools and the vendor's DBC (the 
 from __future__ import annotations
 
 import asyncio
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -12,15 +13,31 @@ from typing import Any
 import can
 import cantools
 
-from tests.shared import ODRIVE_DBC
+from tests.shared import DEVICES_MD, ODRIVE_DBC
 from tether.daemon.settings import LinearAxis
 from tether.daemon.sim.odrive_can import OdriveCanSimulator
 from tether.daemon.transports.base import AxisBinding
 from tether.daemon.transports.odrive_can import OdriveCanOptions, OdriveCanTransport
 
 DBC = cantools.database.load_file(str(ODRIVE_DBC))
-#: Commands with an empty payload that the vendor's DBC leaves out (named as in devices.md).
-NOT_IN_DBC = {0x002: "Estop", 0x018: "Clear_Errors"}
+
+
+def documented_empty_commands() -> dict[int, str]:
+    """Command id -> name of the commands that devices.md's CAN Simple table (the firmware's documented layout)
+    gives an empty payload."""
+    rows = re.findall(r"^\| (0x[0-9A-Fa-f]+) \| (\w+) \| empty\b", DEVICES_MD.read_text(encoding="utf-8"), re.M)
+    return {int(ident, 16): name for ident, name in rows}
+
+
+#: The commands the vendor's DBC leaves out (Estop, Clear_Errors): checked against devices.md, 0 data bytes.
+NOT_IN_DBC = {ident: name for ident, name in documented_empty_commands().items()
+              if ident not in {m.frame_id for m in DBC.messages}}
+
+
+def strict_decode(message: cantools.database.Message, data: bytes) -> dict[str, Any]:
+    """The DBC's decoding of exactly ``message.length`` bytes: a payload shorter or longer than the vendor's
+    database says is an error, never padded or cut."""
+    return dict(message.decode(data, decode_choices=False, allow_truncated=False, allow_excess=False))
 TURNS_PER_MM = 1 / 188.5
 HOME_MM = 1000.0
 
@@ -41,7 +58,8 @@ class Decoded:
 
 
 class Probe(can.Listener):
-    """Every frame seen on the bus, decoded with the vendor's DBC (id masked with 0x1F, as the DBC notice says)."""
+    """Every frame seen on the bus, decoded with the vendor's DBC (id masked with 0x1F, as the DBC notice says);
+    a frame whose length is not the DBC's (or devices.md's for the two it leaves out) fails the test."""
 
     def __init__(self) -> None:
         self.frames: list[can.Message] = []
@@ -57,11 +75,12 @@ class Probe(can.Listener):
             cmd = msg.arbitration_id & 0x1F
             if cmd in NOT_IN_DBC:
                 found, signals = NOT_IN_DBC[cmd], {}
+                assert msg.dlc == 0 and not msg.is_remote_frame, f"{found} is empty (devices.md), not {msg}"
             else:
                 message = DBC.get_message_by_frame_id(cmd)
                 found = message.name
-                signals = {} if msg.is_remote_frame or not message.signals else dict(
-                    message.decode(bytes(msg.data).ljust(message.length, b"\0"), decode_choices=False))
+                assert msg.dlc == message.length, f"{found} is {message.length} bytes in the DBC, not {msg}"
+                signals = {} if msg.is_remote_frame else strict_decode(message, bytes(msg.data))
             if name is None or found == name:
                 out.append(Decoded(msg.arbitration_id >> 5, found, signals, msg.is_remote_frame))
         return out

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from tests.can_util import DBC, HOME_MM, TURNS_PER_MM, Rig, cable_axes, rig
+from tests.can_util import DBC, HOME_MM, NOT_IN_DBC, TURNS_PER_MM, Rig, cable_axes, rig, strict_decode
 from tests.e2e_util import run
 from tests.machine_util import EXAMPLES
 from tether.daemon.loop import TickInfo
@@ -44,7 +44,7 @@ async def drive(r: Rig, mm: float, mm_s: float, ticks: int = 1, dt: float = 0.00
 @given(st.floats(-1e4, 1e4, width=32), st.floats(-100.0, 100.0))
 def test_set_input_pos_payload_matches_the_dbc(pos: float, vel: float) -> None:
     payload = cs.encode_input_pos(np.array([pos]), np.array([vel]))
-    decoded = DBC.get_message_by_name("Set_Input_Pos").decode(payload)
+    decoded = strict_decode(DBC.get_message_by_name("Set_Input_Pos"), payload)
     assert decoded["Input_Pos"] == pytest.approx(pos, rel=1e-6, abs=1e-6)
     # The int16 feed-forward counts thousandths and saturates at +-32.767 turns/s instead of wrapping.
     assert decoded["Vel_FF"] == pytest.approx(max(-32.767, min(32.767, round(vel * 1000) / 1000)), abs=1e-9)
@@ -58,9 +58,21 @@ def test_heartbeat_round_trips_and_matches_the_dbc(error: int, state: int, motor
     data = cs.encode_heartbeat(hb)
     assert cs.decode_heartbeat(data) == hb
     # The DBC declares the state as 32 bits at bit 32; firmware 0.5.6 puts flags in bytes 5-7 (see its NOTICE).
-    decoded = DBC.get_message_by_name("Heartbeat").decode(data)
+    decoded = strict_decode(DBC.get_message_by_name("Heartbeat"), data)
     assert decoded["Axis_Error"] == error
     assert decoded["Axis_State"] & 0xFF == state
+
+
+@given(st.sampled_from(list(cs.AxisState)))
+def test_set_axis_state_is_the_dbcs_eight_bytes(state: int) -> None:
+    assert strict_decode(DBC.get_message_by_name("Set_Axis_State"), cs.encode_axis_state(state)) == {
+        "Axis_Requested_State": state}
+
+
+def test_the_commands_the_dbc_leaves_out_are_the_empty_ones_devices_md_documents() -> None:
+    # Estop and Clear_Errors carry no payload on firmware 0.5.x; every other command the transport sends is in the
+    # DBC, so the probe checks each frame's length against one of the two.
+    assert NOT_IN_DBC == {cs.Cmd.ESTOP: "Estop", cs.Cmd.CLEAR_ERRORS: "Clear_Errors"}
 
 
 def test_error_bits_are_named() -> None:
@@ -133,6 +145,25 @@ def test_firmware_06_is_another_protocol() -> None:
 
 
 # ----- start-up, setpoints, idle -------------------------------------------------------------------------------
+
+
+def test_every_frame_of_a_session_has_the_length_the_vendor_documents() -> None:
+    async def body() -> None:
+        async with rig([0, 1]) as r:  # start-up
+            await drive(r, HOME_MM + 1.0, 10.0, ticks=5)
+            r.simulator.inject("axis_error", 1, float(cs.AxisError.MOTOR_FAILED | cs.AxisError.ENCODER_FAILED))
+            await faulted(r)  # the transport asks for both error words
+            await asyncio.sleep(0.05)
+            r.transport.estop()
+            r.simulator.inject("clear")
+            await r.transport.recover()  # Clear_Errors again, then closed loop
+            await r.transport.close()
+            # the probe checks each frame's length (DBC, or devices.md for Estop and Clear_Errors) as it decodes
+            names = {d.name for d in r.probe.decoded()}
+            assert {"Clear_Errors", "Set_Controller_Mode", "Set_Axis_State", "Set_Input_Pos", "Estop",
+                    "Get_Motor_Error", "Get_Encoder_Error", "Heartbeat", "Get_Encoder_Estimates"} <= names
+
+    run(body())
 
 
 def test_start_up_clears_errors_sets_position_mode_then_closed_loop() -> None:
@@ -384,7 +415,7 @@ def test_can_log_records_every_frame_in_candump_format(tmp_path: Path) -> None:
                                                         cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_INPUT_POS)}
     assert {f.arbitration_id for f in received} >= {cs.can_id(n, cs.Cmd.HEARTBEAT) for n in (0, 1)}
     last = [f for f in sent if f.arbitration_id == cs.can_id(0, cs.Cmd.SET_INPUT_POS)][-1]
-    decoded = DBC.get_message_by_name("Set_Input_Pos").decode(bytes(last.data))
+    decoded = strict_decode(DBC.get_message_by_name("Set_Input_Pos"), bytes(last.data))
     assert decoded["Input_Pos"] == pytest.approx(turns(HOME_MM + 1.0), rel=1e-6)
 
 

@@ -1,7 +1,10 @@
 """ODrive CAN Simple (firmware 0.5.x): ids, payloads, error names and the bus arithmetic. Pure, no I/O: the
 transport (odrive_can.py) and the node simulator (sim/odrive_can.py) both speak through here.
 
-Bus id = ``node_id << 5 | cmd_id``; little-endian payloads (see the vendor's DBC and devices.md).
+Bus id = ``node_id << 5 | cmd_id``; little-endian payloads. Every frame is as long as the vendor's DBC says (8 bytes
+for all that carry data, Set_Axis_State included: its u32 state and 4 unused bytes). The DBC leaves out Estop
+(0x002) and Clear_Errors (0x018): on firmware 0.5.x both are empty data frames, DLC 0 (devices.md), which is what
+the transport sends.
 """
 
 from __future__ import annotations
@@ -112,6 +115,7 @@ _HEARTBEAT = struct.Struct("<IBBBB")
 _TWO_F32 = struct.Struct("<ff")
 _TWO_I32 = struct.Struct("<ii")
 _I32 = struct.Struct("<i")
+_AXIS_STATE = struct.Struct("<i4x")
 #: Set_Input_Pos for all axes at once: f32 turns, i16 vel_ff in mturns/s, i16 torque_ff in mNm.
 INPUT_POS = np.dtype([("pos", "<f4"), ("vel_ff", "<i2"), ("torque_ff", "<i2")])
 I16_MAX = 32767
@@ -160,7 +164,7 @@ def decode_estimates(data: bytes) -> tuple[float, float]:
 
 
 def encode_axis_state(state: int) -> bytes:
-    return _I32.pack(state)
+    return _AXIS_STATE.pack(state)
 
 
 def decode_i32(data: bytes) -> int:
