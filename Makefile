@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOCKET ?= $(CURDIR)/.demo/tether.sock
 
-.PHONY: web demo demo-spider demo-lidar demo-drone test bench lint clean firmware-test firmware install fuzz check-units
+.PHONY: web demo demo-can demo-spider demo-lidar demo-drone test bench lint clean firmware-test firmware install fuzz check-units
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
@@ -25,9 +25,13 @@ web:
 	@if command -v npm >/dev/null; then $(MAKE) --no-print-directory $(WEB_STAMP); \
 	else echo "make web: npm is missing: tether-web serves the panel without the 3D view (install Node.js and npm)"; fi
 
+# The vase on the printer: through the Arduino relay (demo), or with the winches on ODrive CAN (demo-can).
+PRINT_VASE = $(BIN)/python examples/vase.py .demo/vase.gcode && $(DEMO) --program .demo/vase.gcode --speed 2 --config
 demo: $(STAMP) web
-	$(BIN)/python examples/vase.py .demo/vase.gcode
-	$(DEMO) --config examples/printer9.toml --program .demo/vase.gcode --speed 2
+	$(PRINT_VASE) examples/printer9.toml
+
+demo-can: $(STAMP) web
+	$(PRINT_VASE) examples/printer9-can.toml
 
 demo-lidar: $(STAMP) web
 	$(DEMO) --config examples/lidar.toml --program examples/lidar-scan.toml --then "lidar plot $(CURDIR)/.demo/lidar-scan.png"

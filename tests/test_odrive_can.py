@@ -15,7 +15,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from tests.can_util import DBC, HOME_MM, NOT_IN_DBC, TURNS_PER_MM, Rig, cable_axes, rig, strict_decode
-from tests.e2e_util import run
+from tests.e2e_util import StartDaemon, allowing_programs, run, until
+from tests.gcode_util import SQUARE
 from tests.machine_util import EXAMPLES
 from tether.daemon.loop import TickInfo
 from tether.daemon.machine import Machine
@@ -25,6 +26,7 @@ from tether.daemon.state import Event, State
 from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import LinkState, TransportError, bound_axes
 from tether.daemon.transports.odrive_can import OdriveCanOptions, OdriveCanTransport
+from tether.protocol.client import Client
 
 
 def turns(mm: float) -> float:
@@ -467,3 +469,51 @@ def test_any_frame_is_taken_or_faults_with_a_reason_never_raises(ident: int, dat
     elif ours and cmd == cs.Cmd.GET_ENCODER_ESTIMATES:  # accepted: finite estimates, now the feedback
         position, _ = transport.feedback()
         assert math.isfinite(position[node])
+
+
+# ----- examples/printer9-can.toml: the G-code printer over CAN -------------------------------------------------
+
+
+def test_printer9_can_is_printer9_with_its_winches_on_can() -> None:
+    over_can, relay = (load_settings(EXAMPLES / name).model_dump(mode="json")
+                       for name in ("printer9-can.toml", "printer9.toml"))
+    assert over_can["transports"]["winches"]["kind"] == "odrive_can"
+    for data in (over_can, relay):
+        del data["machine"], data["transports"]["winches"]
+    assert over_can == relay  # the same axes, extruder, anchors and G-code planner
+    # the wire budget at its 250 Hz: 9 nodes at 1 Mbit/s beside the default feedback carry 713 Hz
+    machine = Machine(load_settings(EXAMPLES / "printer9-can.toml"))
+    budgets = [slot.transport.wire_budget() for slot in machine.slots if slot.transport.kind == "odrive_can"]
+    assert [math.floor(b.max_rate_hz) for b in budgets if b] == [713]
+    assert machine.rate_hz == 250
+    machine.check_wire_budget()
+
+
+@pytest.mark.slow
+def test_tetherd_sim_prints_a_gcode_program_on_printer9_can_to_the_end(tetherd: StartDaemon, tmp_path: Path) -> None:
+    program = tmp_path / "square.gcode"
+    program.write_text(SQUARE)
+    daemon = tetherd(config_text=allowing_programs((EXAMPLES / "printer9-can.toml").read_text(), tmp_path))
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            st = await client.call("status")
+            winches = next(t for t in st["transports"] if t["name"] == "winches")
+            assert (winches["kind"], winches["state"], int(winches["max_rate_hz"])) == ("odrive_can", "active", 713)
+            assert "9 Set_Input_Pos a tick" in winches["wire_budget"] and st["loop"]["rate_hz"] == 250
+            job = await client.call("load", {"path": str(program)})
+            assert job["summary"]["moves"] == 8
+            await client.call("start")
+            progress = 0.0
+            while (st := await client.call("status"))["state"] != "idle":
+                assert st["state"] == "running", st["reason"]
+                progress = max(progress, st["job"]["progress"])
+                await asyncio.sleep(0.05)
+            assert st["reason"] is None and st["job"] is None and progress > 0.9  # it ran to its end
+            # the encoder estimates that came back over CAN show every winch where the program left it
+            await until(lambda: client.call("status"), lambda s: all(
+                abs(a["feedback"] - a["setpoint"]) < 0.05 for a in s["axes"] if a["name"].startswith("cable")),
+                timeout=5.0, what="every winch's encoder estimate at its setpoint")
+
+    run(body(), timeout=60.0)
+    assert daemon.wait_for_log("job square.gcode ended")

@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from tests.e2e_util import REPO, StartDaemon, run, short_program, until
+from tests.e2e_util import REPO, StartDaemon, run, until
+from tests.gcode_util import SQUARE
 from tests.machine_util import EXAMPLES
 from tether.daemon.machine import Machine, WireBudgetExceeded
 from tether.daemon.settings import Settings, load_settings, parse_settings
@@ -85,7 +86,7 @@ def test_machine_refuses_a_load_and_a_start_the_wire_cannot_carry() -> None:
     with pytest.raises(WireBudgetExceeded,
                        match=r"loop.rate_hz 1000 Hz is more than the wire carries: transport winches carries at "
                              r"most 301 Hz \(500 kbit/s; feedback 990 frames/s"):
-        asyncio.run(machine.load(JobSource(name="j", text=short_program())))
+        asyncio.run(machine.load(JobSource(name="j", text=SQUARE)))
     with pytest.raises(WireBudgetExceeded):
         machine.check_wire_budget()  # what start checks too
     machine.rate_hz = 250.0
@@ -94,7 +95,7 @@ def test_machine_refuses_a_load_and_a_start_the_wire_cannot_carry() -> None:
 
 def test_start_is_refused_when_the_rate_was_raised_past_the_budget() -> None:
     machine = Machine(load_settings(PRINTER9_CAN))
-    asyncio.run(machine.load(JobSource(name="j", text=short_program())))
+    asyncio.run(machine.load(JobSource(name="j", text=SQUARE)))
     machine.rate_hz = 800.0  # as a reload of loop.rate_hz leaves it
     with pytest.raises(WireBudgetExceeded, match=r"loop\.rate_hz 800 Hz .* at most 713 Hz"):
         machine.fire(Event.START)
@@ -115,10 +116,10 @@ def test_tetherd_sim_runs_printer9_can_through_its_simulator(tetherd: StartDaemo
     async def body() -> None:
         async with await Client.connect(daemon.socket_path) as client:
             st = await client.call("status")
-            [winches] = st["transports"]
+            winches = next(t for t in st["transports"] if t["name"] == "winches")
             assert (winches["kind"], winches["state"], int(winches["max_rate_hz"])) == ("odrive_can", "active", 713)
             with pytest.raises(RpcError) as info:
-                await client.call("load", {"program": short_program()})
+                await client.call("load", {"program": SQUARE})
             assert info.value.code == ErrorCode.INVALID_SETTINGS
             assert "loop.rate_hz 800 Hz" in info.value.message and "at most 713 Hz" in info.value.message
             channel = (await client.call("settings.get"))["settings"]["transports"]["winches"]["options"]["channel"]
@@ -129,7 +130,7 @@ def test_tetherd_sim_runs_printer9_can_through_its_simulator(tetherd: StartDaemo
             # the simulator survived the reload: same bus, transport still up
             assert after["settings"]["transports"]["winches"]["options"]["channel"] == channel
             assert (await client.call("status"))["transports"][0]["state"] == "active"
-            await client.call("load", {"program": short_program()})
+            await client.call("load", {"program": SQUARE})
             assert (await client.call("status"))["state"] == "ready"
 
     run(body())

@@ -167,7 +167,7 @@ def test_lidar_beams_end_where_they_hit() -> None:
 
 @pytest.mark.parametrize(("file", "kind"), [("printer9.toml", "printer"), ("spider.toml", "spider"),
                                             ("drone.toml", "drone"), ("lidar.toml", "lidar"),
-                                            ("printer9-can.toml", "none")])
+                                            ("printer9-can.toml", "printer")])
 def test_every_example_machine_gets_its_drawing(file: str, kind: str) -> None:
     scene = scene_for(example(file))
     assert scene.kind == kind

@@ -1,6 +1,6 @@
-"""Hardware-in-loop scenarios over direct CAN: the 9-cable printer (examples/printer9-can.toml: 5 ODrive boards,
-9 nodes) runs a job, and CAN faults each end in ``fault`` with the reason, motion stopped, the daemon answering,
-the job kept, and ``clear`` then a new start working."""
+"""Hardware-in-loop scenarios over direct CAN: the 9-cable G-code printer (examples/printer9-can.toml: 5 ODrive
+boards, 9 nodes) prints a program, and CAN faults each end in ``fault`` with the reason, motion stopped, the daemon
+answering, the job kept, and ``clear`` then a new start working."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from typing import Any
 
 import pytest
 
-from tests.e2e_util import REPO, run, sweep_program, until
+from tests.e2e_util import REPO, run, until
+from tests.gcode_util import SQUARE
 from tests.hil.conftest import HilDaemon, StartHil
 from tether.protocol.client import Client
 from tether.protocol.errors import ErrorCode, RpcError
@@ -18,18 +19,18 @@ from tether.protocol.errors import ErrorCode, RpcError
 pytestmark = [pytest.mark.slow, pytest.mark.hil]
 
 PRINTER9_CAN = REPO / "examples" / "printer9-can.toml"
-LOW, HIGH = 1802.776, 3354.102
-CABLES = [f"cable{i}" for i in range(1, 10)]
 
 
-def job(offset_mm: float, swings: int, name: str) -> str:
-    """Every cable out and back by ``offset_mm``, ``swings`` times."""
-    waypoints = []
-    for k in range(swings):
-        sign = 1.0 if k % 2 == 0 else 0.0
-        waypoints.append({c: (LOW if i < 6 else HIGH) + sign * offset_mm * (1 if i % 2 else -1)
-                          for i, c in enumerate(CABLES)})
-    return sweep_program(waypoints, name=name)
+def long_job(moves: int) -> str:
+    """G-code: 10 mm below the effector's home, ``moves`` diagonals of 141 mm across the print area's centre and
+    back at 50 mm/s (about 3 s each), which change every cable's length."""
+    corners = ["X75 Y55", "X175 Y155"]
+    return "\n".join(["G21", "G90", "G1 Z690 F3000", *(f"G1 {corners[k % 2]} F3000" for k in range(moves))]) + "\n"
+
+
+def winches(st: dict[str, Any]) -> dict[str, Any]:
+    found: dict[str, Any] = next(t for t in st["transports"] if t["name"] == "winches")
+    return found
 
 
 async def status(client: Client) -> dict[str, Any]:
@@ -67,10 +68,9 @@ def test_printer_job_over_can(hil: StartHil) -> None:
     async def body() -> None:
         async with await machine.client() as client:
             st = await status(client)
-            [winches] = st["transports"]
-            assert (winches["kind"], winches["state"]) == ("odrive_can", "active")
-            assert int(winches["max_rate_hz"]) == 713  # 1 Mbit/s, 9 nodes, default cyclic traffic
-            await client.call("load", {"program": job(60.0, 3, "can job")})
+            assert (winches(st)["kind"], winches(st)["state"]) == ("odrive_can", "active")
+            assert int(winches(st)["max_rate_hz"]) == 713  # 1 Mbit/s, 9 nodes, default cyclic traffic
+            await client.call("load", {"program": SQUARE, "name": "can job"})
             await client.call("start")
             await wait_state(client, "running")
             done = await wait_state(client, "idle", timeout=30.0)
@@ -78,9 +78,10 @@ def test_printer_job_over_can(hil: StartHil) -> None:
             await at_rest(client)
             # The encoder estimates that come back over CAN show every winch where the job left it.
             final = await until(lambda: status(client),
-                                lambda s: all(abs(a["feedback"] - a["setpoint"]) < 0.05 for a in s["axes"]),
+                                lambda s: all(abs(a["feedback"] - a["setpoint"]) < 0.05 for a in s["axes"]
+                                              if a["name"].startswith("cable")),
                                 timeout=5.0, what="every winch's encoder estimate at its setpoint")
-            assert final["transports"][0]["state"] == "active"
+            assert winches(final)["state"] == "active"
             assert final["state"] == "idle"
 
     run(body(), timeout=60.0)
@@ -103,14 +104,14 @@ def test_can_fault_stops_the_job_and_clear_resumes_it(hil: StartHil, fault: str,
 
     async def body() -> None:
         async with await machine.client() as client:
-            await client.call("load", {"program": job(150.0, 8, "long can job")})
+            await client.call("load", {"program": long_job(8), "name": "long can job"})
             await client.call("start")
             await until(lambda: status(client), lambda s: s["job"] and s["job"]["progress"] > 0.05, timeout=15.0,
                         what="the job under way")
             await inject(machine, client, fault, address, value)
             faulted = await wait_state(client, "fault", timeout=20.0)
             assert re.search(reason, faulted["reason"]), faulted["reason"]
-            assert faulted["transports"][0]["state"] == "faulted"
+            assert winches(faulted)["state"] == "faulted"
             held = await at_rest(client)  # braked along the path, then holds
             assert held["state"] == "fault"
             assert (await client.call("ping"))["monotonic_s"] > 0  # the daemon still answers
@@ -120,7 +121,7 @@ def test_can_fault_stops_the_job_and_clear_resumes_it(hil: StartHil, fault: str,
             await inject(machine, client, "clear", None, None)  # the wiring is fixed
             assert (await clear_when_at_rest(client))["state"] == "ready"
             st = await status(client)
-            assert st["transports"][0]["state"] == "active"
+            assert winches(st)["state"] == "active"
             # clear rejoins the job where the axes stopped: the move under way starts again, none before it
             assert 0.0 <= st["job"]["progress"] <= progress
             await client.call("start")
@@ -164,7 +165,7 @@ def test_estop_over_can_cuts_every_node_and_clear_rearms_them(hil: StartHil) -> 
 
     async def body() -> None:
         async with await machine.client() as client:
-            await client.call("load", {"program": job(150.0, 8, "estopped job")})
+            await client.call("load", {"program": long_job(8), "name": "estopped job"})
             await client.call("start")
             await until(lambda: status(client), lambda s: s["job"] and s["job"]["progress"] > 0.05, timeout=15.0,
                         what="the job under way")
@@ -175,9 +176,9 @@ def test_estop_over_can_cuts_every_node_and_clear_rearms_them(hil: StartHil) -> 
             # the nodes' ESTOP_REQUESTED heartbeats are expected: the transport does not call them a fault
             await asyncio.sleep(0.4)
             st = await status(client)
-            assert (st["state"], st["reason"], st["transports"][0]["reason"]) == ("estop", "hand in the frame", None)
+            assert (st["state"], st["reason"], winches(st)["reason"]) == ("estop", "hand in the frame", None)
             assert (await clear_when_at_rest(client))["state"] == "ready"
-            assert (await status(client))["transports"][0]["state"] == "active"
+            assert winches(await status(client))["state"] == "active"
             await client.call("start")
             await wait_state(client, "running")
             await client.call("stop")
