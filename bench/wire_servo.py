@@ -73,9 +73,9 @@ class Drain:
         os.close(self.master)
 
 
-def _time(step: Callable[[int], None]) -> np.ndarray:
-    samples = np.empty(TICKS, dtype=np.int64)
-    for k in range(TICKS):
+def _time(step: Callable[[int], None], ticks: int) -> np.ndarray:
+    samples = np.empty(ticks, dtype=np.int64)
+    for k in range(ticks):
         start = time.perf_counter_ns()
         step(k)
         samples[k] = time.perf_counter_ns() - start
@@ -133,7 +133,7 @@ def _peer(protocol: str, transport: ServoSerialTransport, fd: int) -> tuple[str,
     return "plain bytes build", plain
 
 
-def measure(protocol: str) -> Row:
+def measure(protocol: str, ticks: int = TICKS) -> Row:
     settings = load_settings(EXAMPLES / f"spider-{protocol}.toml")
     axes = [b for _, b in bound_axes(settings.axes, "servos")]
     options = ServoSerialOptions.model_validate(settings.transports["servos"].options)
@@ -142,7 +142,7 @@ def measure(protocol: str) -> Row:
     drain = Drain()
     try:
         rng = np.random.default_rng(1)
-        angles = rng.uniform(-0.3, 0.3, size=(TICKS, len(axes)))
+        angles = rng.uniform(-0.3, 0.3, size=(ticks, len(axes)))
         bytes_per_tick = len(session.command(transport.map.to_device(angles[0]), 0.001))
 
         def tether_step(k: int) -> None:  # what write() does each tick: map, encode, send
@@ -151,8 +151,8 @@ def measure(protocol: str) -> Row:
         peer_name, peer = _peer(protocol, transport, drain.slave)
         tether_ns, peer_ns = [], []
         for _ in range(3):  # interleaved, so that both see the same machine load
-            tether_ns.append(_time(tether_step))
-            peer_ns.append(_time(lambda k: peer(angles[k])))
+            tether_ns.append(_time(tether_step, ticks))
+            peer_ns.append(_time(lambda k: peer(angles[k]), ticks))
         t50, t99, _ = percentiles(np.concatenate(tether_ns))
         p50, _, _ = percentiles(np.concatenate(peer_ns))
         budget = wire_budget(session, options.root.baud, options.root.poll_hz)
@@ -162,8 +162,8 @@ def measure(protocol: str) -> Row:
         drain.close()
 
 
-def rows() -> list[Row]:
-    return [measure(protocol) for protocol in ("ssc32", "maestro", "dynamixel")]
+def rows(ticks: int = TICKS) -> list[Row]:
+    return [measure(protocol, ticks) for protocol in ("ssc32", "maestro", "dynamixel")]
 
 
 def print_rows(results: list[Row]) -> None:

@@ -1,10 +1,12 @@
 """ODrive CAN test helpers: a transport and its node simulator on one virtual bus, and a probe on the same bus
-that records every frame and decodes it with cantools and the vendor's DBC (the independent oracle)."""
+that records every frame and decodes it with cantools and the vendor's DBC (the independent oracle). The transport
+runs either on python-can's virtual bus or on a stand-in for socketcan's raw socket (``RawSocketBus``)."""
 
 from __future__ import annotations
 
 import asyncio
 import re
+import socket
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -12,6 +14,7 @@ from typing import Any
 
 import can
 import cantools
+from can.interfaces.socketcan.socketcan import dissect_can_frame
 
 from tests.shared import DEVICES_MD, ODRIVE_DBC
 from tether.daemon.settings import LinearAxis
@@ -86,6 +89,61 @@ class Probe(can.Listener):
         return out
 
 
+class RawSocketBus(can.BusABC):
+    """python-can's socketcan bus as the transport sees it, on a host without AF_CAN (no vcan here): ``socket`` is
+    one end of a datagram socket pair, as ``SocketcanBus.socket`` is the raw CAN socket. What is written to it is
+    read back on the event loop as the kernel's struct can_frame (python-can's own ``dissect_can_frame``) and put on
+    the virtual channel, where the node simulator and the probe are; frames sent as messages and the frames
+    received go over the virtual bus."""
+
+    def __init__(self, channel: str) -> None:
+        super().__init__(channel=channel)
+        self.virtual = can.Bus(interface="virtual", channel=channel)
+        self.socket, self.peer = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.peer.setblocking(False)
+        self.written = 0  # frames written to the socket and forwarded
+        self._loop = asyncio.get_running_loop()
+        self.resume()
+
+    def pause(self) -> None:
+        """Stop reading the socket, as a controller whose transmit queue is full stops taking frames."""
+        self._loop.remove_reader(self.peer.fileno())
+
+    def resume(self) -> None:
+        self._loop.add_reader(self.peer.fileno(), self._forward)
+
+    def _forward(self) -> None:
+        while True:
+            try:
+                frame = self.peer.recv(64)
+            except BlockingIOError:
+                return
+            ident, length, _, data = dissect_can_frame(frame)
+            assert len(frame) == 16 and ident <= 0x7FF, f"not a standard struct can_frame: {frame.hex(' ')}"
+            self.virtual.send(can.Message(arbitration_id=ident, data=data, dlc=length, is_extended_id=False))
+            self.written += 1
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.virtual.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.virtual.recv(timeout), True
+
+    def shutdown(self) -> None:
+        self.pause()
+        self.socket.close()
+        self.peer.close()
+        self.virtual.shutdown()
+        super().shutdown()
+
+
+class RawSocketTransport(OdriveCanTransport):
+    """The transport on a RawSocketBus: its socketcan path."""
+
+    def _open_bus(self) -> can.BusABC:
+        return RawSocketBus(self.opts.channel)
+
+
 @dataclass
 class Rig:
     transport: OdriveCanTransport
@@ -98,14 +156,16 @@ class Rig:
 
 
 @asynccontextmanager
-async def rig(nodes: list[int] | None = None, open_transport: bool = True, **options: Any) -> AsyncIterator[Rig]:
+async def rig(nodes: list[int] | None = None, open_transport: bool = True, raw_socket: bool = False,
+              **options: Any) -> AsyncIterator[Rig]:
+    """``raw_socket``: the transport on the socketcan stand-in (RawSocketBus) instead of the virtual bus."""
     axes = cable_axes(nodes if nodes is not None else [0, 1, 2])
     simulator = OdriveCanSimulator("winches", OdriveCanOptions(**options), axes)
     sim_options = await simulator.start()
     bus = can.Bus(interface="virtual", channel=simulator.channel)
     probe = Probe()
     notifier = can.Notifier(bus, [probe], timeout=0.05, loop=asyncio.get_running_loop())
-    transport = OdriveCanTransport("winches", sim_options, axes)
+    transport = (RawSocketTransport if raw_socket else OdriveCanTransport)("winches", sim_options, axes)
     try:
         if open_transport:
             await transport.open()

@@ -14,7 +14,17 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from tests.can_util import DBC, HOME_MM, NOT_IN_DBC, TURNS_PER_MM, Rig, cable_axes, rig, strict_decode
+from tests.can_util import (
+    DBC,
+    HOME_MM,
+    NOT_IN_DBC,
+    TURNS_PER_MM,
+    RawSocketBus,
+    Rig,
+    cable_axes,
+    rig,
+    strict_decode,
+)
 from tests.e2e_util import StartDaemon, allowing_programs, run, until
 from tests.gcode_util import SQUARE
 from tests.machine_util import EXAMPLES
@@ -27,6 +37,9 @@ from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import LinkState, TransportError, bound_axes
 from tether.daemon.transports.odrive_can import OdriveCanOptions, OdriveCanTransport
 from tether.protocol.client import Client
+
+#: Each test marked with it runs on python-can's virtual bus and on socketcan's path (the raw-socket stand-in).
+BUSES = pytest.mark.parametrize("raw_socket", [False, True], ids=["python-can", "socketcan"])
 
 
 def turns(mm: float) -> float:
@@ -43,14 +56,24 @@ async def drive(r: Rig, mm: float, mm_s: float, ticks: int = 1, dt: float = 0.00
 # ----- the wire format, against the DBC ------------------------------------------------------------------------
 
 
-@given(st.floats(-1e4, 1e4, width=32), st.floats(-100.0, 100.0))
-def test_set_input_pos_payload_matches_the_dbc(pos: float, vel: float) -> None:
-    payload = cs.encode_input_pos(np.array([pos]), np.array([vel]))
+@given(st.floats(-1e4, 1e4, width=32), st.floats(-100.0, 100.0), st.integers(0, 8))
+def test_set_input_pos_payload_matches_the_dbc(pos: float, vel: float, offset: int) -> None:
+    buffer = bytearray(b"\xa5" * (offset + 8 + 3))
+    cs.pack_input_pos([(buffer, offset)], [pos], [vel])
+    assert buffer[:offset] + buffer[offset + 8:] == b"\xa5" * (offset + 3)  # in place, nothing else touched
+    payload = bytes(buffer[offset:offset + 8])
     decoded = strict_decode(DBC.get_message_by_name("Set_Input_Pos"), payload)
     assert decoded["Input_Pos"] == pytest.approx(pos, rel=1e-6, abs=1e-6)
     # The int16 feed-forward counts thousandths and saturates at +-32.767 turns/s instead of wrapping.
     assert decoded["Vel_FF"] == pytest.approx(max(-32.767, min(32.767, round(vel * 1000) / 1000)), abs=1e-9)
     assert decoded["Torque_FF"] == 0
+    assert cs.decode_input_pos(payload) == pytest.approx((decoded["Input_Pos"], decoded["Vel_FF"], 0.0), abs=1e-12)
+
+
+@pytest.mark.parametrize(("vel", "count"), [(math.inf, 32767), (-math.inf, -32767), (math.nan, 0), (32.7675, 32767),
+                                            (0.0005, 0), (0.0015, 2), (-40.0, -32767)])
+def test_feed_forward_rounds_half_to_even_and_saturates(vel: float, count: int) -> None:
+    assert cs.feed_forward(vel) == count
 
 
 @given(st.integers(0, 0xFFFFFFFF), st.sampled_from(list(cs.AxisState)), st.booleans(), st.booleans(), st.booleans())
@@ -168,9 +191,10 @@ def test_every_frame_of_a_session_has_the_length_the_vendor_documents() -> None:
     run(body())
 
 
-def test_start_up_clears_errors_sets_position_mode_then_closed_loop() -> None:
+@BUSES
+def test_start_up_clears_errors_sets_position_mode_then_closed_loop(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([4, 5, 9]) as r:
+        async with rig([4, 5, 9], raw_socket=raw_socket) as r:
             assert r.transport.state is LinkState.ACTIVE
             for node in (4, 5, 9):
                 sent = [d for d in r.probe.decoded() if d.node == node and d.name != "Heartbeat"
@@ -185,9 +209,10 @@ def test_start_up_clears_errors_sets_position_mode_then_closed_loop() -> None:
     run(body())
 
 
-def test_each_tick_sends_one_set_input_pos_per_node_with_clamped_feed_forward() -> None:
+@BUSES
+def test_each_tick_sends_one_set_input_pos_per_node_with_clamped_feed_forward(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([1, 2]) as r:
+        async with rig([1, 2], raw_socket=raw_socket) as r:
             before = len(r.probe.decoded("Set_Input_Pos"))
             r.transport.write(np.array([1010.0, 990.0]), np.array([40.0, -10_000.0]), 0.004)
             await asyncio.sleep(0.05)
@@ -201,9 +226,10 @@ def test_each_tick_sends_one_set_input_pos_per_node_with_clamped_feed_forward() 
     run(body())
 
 
-def test_the_motors_follow_and_feedback_comes_back_in_mm() -> None:
+@BUSES
+def test_the_motors_follow_and_feedback_comes_back_in_mm(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([0, 1, 2]) as r:
+        async with rig([0, 1, 2], raw_socket=raw_socket) as r:
             for k in range(1, 101):
                 await drive(r, HOME_MM + 0.4 * k, 100.0)
             await drive(r, HOME_MM + 40.0, 0.0, ticks=25)
@@ -214,9 +240,10 @@ def test_the_motors_follow_and_feedback_comes_back_in_mm() -> None:
     run(body())
 
 
-def test_close_sets_every_node_idle() -> None:
+@BUSES
+def test_close_sets_every_node_idle(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([0, 7]) as r:
+        async with rig([0, 7], raw_socket=raw_socket) as r:
             await r.transport.close()
             idle = [d.node for d in r.probe.decoded("Set_Axis_State") if d.signals["Axis_Requested_State"] == 1]
             assert idle == [0, 7]
@@ -226,9 +253,10 @@ def test_close_sets_every_node_idle() -> None:
     run(body())
 
 
-def test_estop_sends_estop_frames_and_stops_writing() -> None:
+@BUSES
+def test_estop_sends_estop_frames_and_stops_writing(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([0, 1]) as r:
+        async with rig([0, 1], raw_socket=raw_socket) as r:
             r.transport.estop()
             await asyncio.sleep(0.05)
             assert [d.node for d in r.probe.decoded("Estop")] == [0, 1]
@@ -241,6 +269,41 @@ def test_estop_sends_estop_frames_and_stops_writing() -> None:
             await r.transport.recover()
             assert r.transport.state is LinkState.ACTIVE
             assert [n.state for n in r.simulator.nodes] == [cs.AxisState.CLOSED_LOOP_CONTROL] * 2
+
+    run(body())
+
+
+def test_on_socketcan_the_setpoints_are_written_to_the_raw_socket_one_frame_a_write() -> None:
+    async def body() -> None:
+        async with rig([3, 4], raw_socket=True) as r:
+            bus = r.transport.bus
+            assert isinstance(bus, RawSocketBus)
+            before, decoded = bus.written, len(r.probe.decoded("Set_Input_Pos"))
+            for k in range(1, 4):
+                await drive(r, HOME_MM + k, 50.0)
+            await asyncio.sleep(0.05)
+            assert bus.written - before == 6  # 2 nodes, 3 ticks: every setpoint, and only setpoints, by the socket
+            sent = r.probe.decoded("Set_Input_Pos")[decoded:]
+            assert [(d.node, d.signals["Input_Pos"]) for d in sent[-2:]] == [
+                (3, pytest.approx(turns(HOME_MM + 3), rel=1e-6)), (4, pytest.approx(turns(HOME_MM + 3), rel=1e-6))]
+
+    run(body())
+
+
+def test_a_raw_socket_that_takes_no_more_frames_is_a_bus_fault() -> None:
+    async def body() -> None:
+        async with rig([0], raw_socket=True) as r:
+            bus = r.transport.bus
+            assert isinstance(bus, RawSocketBus)
+            bus.pause()
+            for _ in range(5000):  # one frame a tick, until the socket's queue is full
+                r.transport.write(np.array([HOME_MM]), np.array([0.0]), 0.004)
+                await asyncio.sleep(0)
+                if r.transport.state is LinkState.FAULTED:
+                    break
+            assert re.fullmatch(r"winches: bus error on virtual \S+: cannot send 0x00C: .*temporarily unavailable",
+                                r.transport.reason or ""), r.transport.reason
+            bus.resume()
 
     run(body())
 

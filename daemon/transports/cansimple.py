@@ -11,12 +11,9 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from enum import IntEnum, IntFlag
 from typing import NamedTuple
-
-import numpy as np
-
-from tether.planners.base import FloatArray
 
 MAX_NODE = 63
 CMD_MASK = 0x1F
@@ -116,8 +113,8 @@ _TWO_F32 = struct.Struct("<ff")
 _TWO_I32 = struct.Struct("<ii")
 _I32 = struct.Struct("<i")
 _AXIS_STATE = struct.Struct("<i4x")
-#: Set_Input_Pos for all axes at once: f32 turns, i16 vel_ff in mturns/s, i16 torque_ff in mNm.
-INPUT_POS = np.dtype([("pos", "<f4"), ("vel_ff", "<i2"), ("torque_ff", "<i2")])
+#: Set_Input_Pos: f32 turns, i16 vel_ff in mturns/s, i16 torque_ff in mNm.
+INPUT_POS = struct.Struct("<fhh")
 I16_MAX = 32767
 #: The int16 feed-forwards count in thousandths (devices.md).
 FF_SCALE = 1000.0
@@ -181,23 +178,28 @@ def decode_controller_mode(data: bytes) -> tuple[int, int]:
     return control, input_mode
 
 
-def feed_forward(value: FloatArray) -> np.ndarray:
-    """Turns/s (or Nm) to the int16 in thousandths: rounded, and clamped where int16 would wrap."""
-    return np.clip(np.rint(value * FF_SCALE), -I16_MAX, I16_MAX).astype("<i2")
+def feed_forward(value: float) -> int:
+    """Turns/s (or Nm) to the int16 in thousandths: rounded half to even, and clamped where int16 would wrap
+    (NaN, which no limits layer lets through, is 0 rather than an exception in the tick)."""
+    count = value * FF_SCALE
+    if -I16_MAX < count < I16_MAX:
+        return round(count)
+    return 0 if math.isnan(count) else int(math.copysign(I16_MAX, count))
 
 
-def encode_input_pos(pos_turns: FloatArray, vel_turns_s: FloatArray) -> bytes:
-    """One Set_Input_Pos payload per axis, 8 bytes each, concatenated (vectorized over all axes)."""
-    batch = np.zeros(len(pos_turns), dtype=INPUT_POS)
-    batch["pos"] = pos_turns
-    batch["vel_ff"] = feed_forward(vel_turns_s)
-    return batch.tobytes()
+def pack_input_pos(payloads: Sequence[tuple[bytearray, int]], pos_turns: Sequence[float],
+                   vel_turns_s: Sequence[float]) -> None:
+    """Set_Input_Pos payloads (no torque feed-forward) written in place, axis i's into ``payloads[i]``, a
+    (buffer, offset) pair."""
+    pack = INPUT_POS.pack_into
+    for (buffer, offset), pos, vel in zip(payloads, pos_turns, vel_turns_s, strict=True):
+        pack(buffer, offset, pos, feed_forward(vel), 0)
 
 
 def decode_input_pos(data: bytes) -> tuple[float, float, float]:
     """(turns, vel_ff turns/s, torque_ff Nm) of one Set_Input_Pos payload."""
-    row = np.frombuffer(data, dtype=INPUT_POS, count=1)[0]
-    return float(row["pos"]), float(row["vel_ff"]) / FF_SCALE, float(row["torque_ff"]) / FF_SCALE
+    pos, vel_ff, torque_ff = INPUT_POS.unpack(data)
+    return pos, vel_ff / FF_SCALE, torque_ff / FF_SCALE
 
 
 # ----- the wire budget -----------------------------------------------------------------------------------------

@@ -3,8 +3,11 @@ being the axis' ``address``.
 
 Start-up per node: clear errors, position control with passthrough input, closed loop; the link is up when every
 node's heartbeat shows closed loop and it has sent an encoder estimate. Each tick one Set_Input_Pos per node is
-encoded in the tick and sent right after it on the event loop. Heartbeats and encoder estimates are watched per
-node; an error heartbeat, missed heartbeats, lost estimates, a malformed frame or a bus error fault the link.
+packed in place into frames built once (``struct.pack_into``, no object a frame) and sent right after the tick on
+the event loop: on socketcan the frames are the kernel's own ``struct can_frame``s in one buffer, written straight to
+the bus's raw socket, one write a frame (CAN_RAW takes no batch); on other interfaces one reused ``can.Message``
+a node goes through python-can. Heartbeats and encoder estimates are watched per node; an error heartbeat, missed
+heartbeats, lost estimates, a malformed frame or a bus error fault the link.
 """
 
 from __future__ import annotations
@@ -113,12 +116,15 @@ class OdriveCanTransport(Transport):
         # One Set_Input_Pos frame per node, filled in place each tick (sent before the next tick fills it again).
         self._setpoints = [can.Message(arbitration_id=cs.can_id(node, cs.Cmd.SET_INPUT_POS), data=bytearray(8),
                                        is_extended_id=False) for node in self.nodes]
+        # Where each node's payload is packed (buffer, offset), and on socketcan the raw frames that carry them.
+        self._payloads: list[tuple[bytearray, int]] = [(msg.data, 0) for msg in self._setpoints]
+        self._raw: tuple[socket.socket, list[memoryview]] | None = None
         self.bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._log: can.CanutilsLogWriter | None = None
         self._logged_before = False
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._pending: list[can.Message] = []
+        self._setpoints_due = False
         self._flush_scheduled = False
         self.estopped = False
         self._reset_watch()
@@ -160,20 +166,25 @@ class OdriveCanTransport(Transport):
 
     # ----- lifecycle -------------------------------------------------------------------------------------------
 
+    def _open_bus(self) -> can.BusABC:
+        return can.Bus(interface=self.opts.interface, channel=self.opts.channel, bitrate=self.opts.bitrate)
+
     async def open(self) -> None:
         self.state, self.reason, self.estopped = LinkState.OPENING, None, False
         self._loop = asyncio.get_running_loop()
-        self._pending = []
+        self._setpoints_due = False
         self._reset_watch()
         where = f"{self.opts.interface} {self.opts.channel}"
         try:
-            bus = can.Bus(interface=self.opts.interface, channel=self.opts.channel, bitrate=self.opts.bitrate)
+            bus = self._open_bus()
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             self.state = LinkState.CLOSED
             raise TransportError(f"{self.name}: cannot open CAN bus {where}: {exc}") from None
-        sock = getattr(bus, "socket", None)
+        sock = getattr(bus, "socket", None)  # socketcan's raw CAN socket
         if isinstance(sock, socket.socket):
             sock.setblocking(False)  # a full transmit queue must be an error, never a wait on the event loop
+        # With can_log, setpoints go through python-can as messages, which its log writer records.
+        self._setpoints_on(sock if isinstance(sock, socket.socket) and not self.opts.can_log else None)
         self.bus = bus
         listeners: list[can.Listener] = [_Receiver(self)]
         if self.opts.can_log:
@@ -231,9 +242,25 @@ class OdriveCanTransport(Transport):
             return f"{what} (no encoder estimate)"
         return f"{what} (last heartbeat: {hb.describe()})"
 
+    def _setpoints_on(self, sock: socket.socket | None) -> None:
+        """Pack the setpoints into the reused messages, or (``sock``: socketcan's raw socket) into one buffer of
+        kernel frames, each laid out once by python-can itself and written to the socket as it is."""
+        if sock is None:
+            self._raw = None
+            self._payloads = [(msg.data, 0) for msg in self._setpoints]
+            return
+        from can.interfaces.socketcan.socketcan import CAN_FRAME_HEADER_STRUCT, build_can_frame
+
+        frames = [build_can_frame(msg) for msg in self._setpoints]
+        size = len(frames[0])  # struct can_frame: the header, then 8 data bytes
+        buffer = bytearray(b"".join(frames))
+        view = memoryview(buffer)
+        self._raw = (sock, [view[k * size:(k + 1) * size] for k in range(len(frames))])
+        self._payloads = [(buffer, k * size + CAN_FRAME_HEADER_STRUCT.size) for k in range(len(frames))]
+
     async def close(self) -> None:
         if self.bus is not None and self.state is not LinkState.CLOSED:
-            self._pending = []
+            self._setpoints_due = False
             for node in self.nodes:
                 self._send(cs.can_id(node, cs.Cmd.SET_AXIS_STATE), cs.encode_axis_state(cs.AxisState.IDLE))
             await self._wait_idle(time.time())
@@ -269,19 +296,29 @@ class OdriveCanTransport(Transport):
         if self.state not in (LinkState.ACTIVE, LinkState.FAULTED) or self.estopped or self._loop is None:
             return
         turns, turns_s = self.turns.to_turns(position, velocity)
-        payload = cs.encode_input_pos(turns, turns_s)
-        for i, msg in enumerate(self._setpoints):
-            msg.data[:] = payload[8 * i:8 * i + 8]
-        self._pending = self._setpoints
+        cs.pack_input_pos(self._payloads, turns.tolist(), turns_s.tolist())
+        self._setpoints_due = True
         if not self._flush_scheduled:
             self._flush_scheduled = True
             self._loop.call_soon(self._flush)  # sent in the slack right after the tick
 
     def _flush(self) -> None:
         self._flush_scheduled = False
-        frames, self._pending = self._pending, []
-        for msg in frames:
-            self._transmit(msg)
+        if not self._setpoints_due:
+            return  # e-stopped or closed since the tick
+        self._setpoints_due = False
+        if self._raw is None:
+            for msg in self._setpoints:
+                if not self._transmit(msg):
+                    return
+            return
+        sock, frames = self._raw
+        for msg, frame in zip(self._setpoints, frames, strict=True):
+            try:
+                sock.send(frame)
+            except OSError as exc:
+                self._fail_bus(f"cannot send 0x{msg.arbitration_id:03X}: {exc}")
+                return
 
     def feedback(self) -> tuple[FloatArray, FloatArray]:
         if self.state is LinkState.ACTIVE:
@@ -326,7 +363,7 @@ class OdriveCanTransport(Transport):
 
     def estop(self) -> None:
         self.estopped = True
-        self._pending = []
+        self._setpoints_due = False
         for node in self.nodes:
             self._send(cs.can_id(node, cs.Cmd.ESTOP), b"")
 
@@ -335,17 +372,19 @@ class OdriveCanTransport(Transport):
     def _send(self, ident: int, data: bytes) -> None:
         self._transmit(can.Message(arbitration_id=ident, data=data, is_extended_id=False))
 
-    def _transmit(self, msg: can.Message) -> None:
+    def _transmit(self, msg: can.Message) -> bool:
+        """Whether ``msg`` was sent (a failure faults the link)."""
         if self.bus is None:
-            return
+            return False
         try:
             self.bus.send(msg)
         except can.CanError as exc:
             self._fail_bus(f"cannot send 0x{msg.arbitration_id:03X}: {exc}")
-            return
+            return False
         if self._log is not None:
             msg.timestamp, msg.is_rx = time.time(), False
             self._log.on_message_received(msg)
+        return True
 
     def _fail_bus(self, why: str) -> None:
         self._fail(f"{self.name}: bus error on {self.opts.interface} {self.opts.channel}: {why}")
