@@ -2,48 +2,41 @@
 
 Exit codes: 0 ok; 1 the daemon answered with an error (or the job ended in fault or estop); 2 usage;
 3 the daemon cannot be reached or the connection was lost; 130 interrupted.
+
+A command costs what it uses, from process start: a command that makes one call (status, load, start, set...)
+goes over a blocking socket and prints plain text, loading neither asyncio, the message models nor rich; the
+commands that follow a stream, and those of other modules (``EXTENSIONS``, imported only when one of their
+commands runs), load what they need when they run.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
-import importlib
+import functools
 import itertools
 import json
 import math
 import os
+import sys
 import time
-from collections.abc import Awaitable, Callable, Iterable, Iterator
+from collections.abc import Awaitable, Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
-from datetime import datetime
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
-from pydantic import BaseModel
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn
-from rich.table import Table
-from rich.text import Text
-
-from tether.protocol.client import Client, ConnectError, ConnectionLost, ProtocolError, client_socket_path, parse
+from tether.protocol import connect
+from tether.protocol.connect import ConnectError, ConnectionLost, ProtocolError, client_socket_path
 from tether.protocol.errors import RpcError
-from tether.protocol.messages import (
-    METHODS,
-    TOPICS,
-    JobInfo,
-    LoopStats,
-    PingResult,
-    ReloadResult,
-    SetResult,
-    SettingsGetResult,
-    StatusResult,
-    TransitionResult,
-    schema_of,
-)
 from tether.protocol.states import LATCHED, MOVING
+from tether.protocol.summaries import SUMMARIES, TOPICS
 
-M = TypeVar("M", bound=BaseModel)
+if TYPE_CHECKING:
+    from pydantic import BaseModel
+    from rich.console import Console
+
+    from tether.protocol.client import Client
+    from tether.protocol.messages import StatusResult
+
+M = TypeVar("M", bound="BaseModel")
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -54,16 +47,38 @@ DEFAULT_TIMEOUT_S = 30.0
 DEFAULT_RATE_HZ = 10.0
 
 Params = Callable[[argparse.Namespace], dict[str, Any]]
-Runner = Callable[[Client, argparse.Namespace, Console], Awaitable[int]]
-Offline = Callable[[argparse.Namespace, Console], int]
-#: ``command(name, help, run=None, offline=None)`` adds a subcommand and returns its parser.
+Runner = Callable[["Client", argparse.Namespace, "Console"], Awaitable[int]]
+Offline = Callable[[argparse.Namespace, "Console"], int]
+#: A command run without a connection of its own to set up (a one-call command, or one that picks its way).
+Plain = Callable[[argparse.Namespace], int]
+#: ``command(name, help=None, run=None, offline=None)`` adds a subcommand and returns its parser; ``help`` may be
+#: left out for a command ``EXTENSIONS`` lists.
 CommandFactory = Callable[..., argparse.ArgumentParser]
 
-#: Modules that add the commands of one machine kind or feature; each has ``register(command: CommandFactory)``.
-#: Imported late: they use this module's helpers.
-COMMAND_MODULES: tuple[str, ...] = ("tether.protocol.cli_gcode", "tether.protocol.cli_gait",
-                                     "tether.protocol.cli_lidar", "tether.protocol.cli_drone",
-                                     "tether.protocol.cli_sim", "tether.protocol.cli_physics")
+#: Commands other modules add (one machine kind or feature each), with their one-line help: the top-level help
+#: lists them, and a module is imported, to ``register(command: CommandFactory)`` its commands, only when one of
+#: them is parsed. So ``--help`` and the core commands never load a planner, numpy or rich.
+EXTENSIONS: dict[str, dict[str, str]] = {
+    "tether.protocol.cli_gcode": {
+        "plan": "preflight a G-code file offline: time, cable ranges and speeds, violations",
+        "trim": "trim a cable's length during a job (ramped within its limits)",
+    },
+    "tether.protocol.cli_gait": {
+        "walk": "walk in a direction, or stop walking (the robot stays under live control)",
+        "move": "walk with a body velocity",
+        "reach": "move one foot to a point (mm, body frame); the other feet hold",
+        "pose": "stand, sit or rest; optionally a body height and tilt",
+        "ik": "solve one leg offline (no daemon): angles, joints and foot for a target in mm, body frame; exit 1 "
+              "when it cannot be reached",
+    },
+    "tether.protocol.cli_lidar": {"lidar": "lidar planner: live range and speed, plots of the scan"},
+    "tether.protocol.cli_drone": {"drone": "drone planner: fly, hold, land, change the flight"},
+    "tether.protocol.cli_sim": {
+        "faults": "list the faults simulated devices can show (tetherd --sim)",
+        "inject": "make a simulated device show a fault (tetherd --sim); `clear` ends them",
+    },
+    "tether.protocol.cli_physics": {"sim": "physics simulation of a legged robot (offline, no daemon)"},
+}
 
 STATE_STYLES = {
     "idle": "dim",
@@ -84,10 +99,6 @@ class JobFailed(Exception):
 # ----- small formatters ----------------------------------------------------------------------------------------
 
 
-def _state(state: str) -> Text:
-    return Text(state, style=STATE_STYLES.get(state, ""))
-
-
 def _clock(seconds: float) -> str:
     minutes, secs = divmod(int(seconds), 60)
     hours, minutes = divmod(minutes, 60)
@@ -104,110 +115,107 @@ def _plain(value: Any) -> str:
     return value if isinstance(value, str) else json.dumps(value)
 
 
+def _dump_json(data: Any) -> None:
+    """JSON on stdout as it came, indented (the one-call commands)."""
+    print(json.dumps(data, indent=2, ensure_ascii=False))
+
+
 def _print_json(out: Console, data: Any, *, indent: int | None = 2) -> None:
-    # indent=None gives one line per document, for streams (NDJSON).
+    """JSON through a rich console (the commands that print with rich); indent=None gives one line per document,
+    for streams."""
     out.print_json(data=data, indent=indent)
 
 
-def _print_error(err: Console, exc: Exception) -> None:
+def _print_error(exc: Exception) -> None:
     """The one place errors are shown: the message, then an error reply's data (such as the field path)."""
-    err.print(Text.assemble(("error: ", "bold red"), str(exc)), soft_wrap=True)
+    lines = [f"error: {exc}"]
     if isinstance(exc, RpcError) and exc.data is not None:
         details = exc.data if isinstance(exc.data, dict) else {"data": exc.data}
-        for key, value in details.items():
-            err.print(Text(f"  {key}: {_plain(value)}"), soft_wrap=True)
+        lines += [f"  {key}: {_plain(value)}" for key, value in details.items()]
+    print("\n".join(lines), file=sys.stderr)
 
 
-# ----- renderers of results ------------------------------------------------------------------------------------
+def _table(title: str, headings: Sequence[str], rows: Sequence[Sequence[str]], align: str,
+           caption: str | None = None) -> str:
+    """A plain-text table; ``align`` has a letter a column, l (left) or r (right)."""
+    widths = [max([len(heading), *(len(row[i]) for row in rows)]) for i, heading in enumerate(headings)]
+
+    def line(cells: Sequence[str]) -> str:
+        return "  ".join(c.ljust(w) if a == "l" else c.rjust(w)
+                         for c, w, a in zip(cells, widths, align, strict=True)).rstrip()
+
+    lines = [title, line(headings), line(["-" * w for w in widths]), *(line(row) for row in rows)]
+    return "\n".join([*lines, caption] if caption else lines)
 
 
-def _render_transition(out: Console, result: TransitionResult) -> None:
-    out.print(Text.assemble(_state(result.state), f" (was {result.previous})"))
+# ----- renderers of one-call replies: plain text from the reply as it came --------------------------------------
 
 
-def _render_job(out: Console, job: JobInfo) -> None:
-    out.print(Text.assemble("loaded ", (job.name, "bold"), f": {_clock(job.duration_s)} at speed factor 1"))
-    for key, value in job.summary.items():
-        out.print(Text(f"  {key}: {_plain(value)}"))
+def _render_transition(result: dict[str, Any]) -> str:
+    return f"{result['state']} (was {result['previous']})"
 
 
-def _render_set(out: Console, result: SetResult) -> None:
-    out.print(Text(f"{result.path} = {json.dumps(result.value)}"))
+def _render_job(result: dict[str, Any]) -> str:
+    lines = [f"loaded {result['name']}: {_clock(result['duration_s'])} at speed factor 1"]
+    lines += [f"  {key}: {_plain(value)}" for key, value in result.get("summary", {}).items()]
+    return "\n".join(lines)
 
 
-def _render_settings(out: Console, result: SettingsGetResult) -> None:
-    out.print(Text(f"settings from {result.source}", style="dim"))
-    _print_json(out, result.settings)
+def _render_set(result: dict[str, Any]) -> str:
+    return f"{result['path']} = {json.dumps(result['value'])}"
 
 
-def _render_reload(out: Console, result: ReloadResult) -> None:
-    changed = ", ".join(result.changed) if result.changed else "nothing changed"
-    out.print(Text(f"reloaded {result.source}: {changed}"))
+def _render_settings(result: dict[str, Any]) -> str:
+    return f"settings from {result['source']}\n{json.dumps(result['settings'], indent=2, ensure_ascii=False)}"
 
 
-def _loop_table(loop: LoopStats) -> Table:
-    table = Table(title=f"loop {loop.rate_hz:g} Hz, period {loop.period_us:,.0f} µs ({loop.event_loop})")
-    for heading in ("", "p50", "p99", "max"):
-        table.add_column(heading, justify="right")
-    table.add_row(
-        "lateness",
-        *(_us(v, loop.period_us) for v in (loop.lateness_p50_us, loop.lateness_p99_us, loop.lateness_max_us)),
-    )
-    table.add_row("work", *(_us(v, loop.period_us) for v in (loop.work_p50_us, loop.work_p99_us, loop.work_max_us)))
-    table.caption = (
-        f"{loop.ticks:,} ticks, {loop.late_ticks:,} late, {loop.skipped_ticks:,} skipped; "
-        f"gc {loop.gc_collections:,} between ticks, {loop.gc_in_tick:,} inside; "
-        f"wakes {loop.spin_us:,.0f} µs early (timer p99 {loop.wake_p99_us:,.0f} µs late)"
-    )
-    return table
+def _render_reload(result: dict[str, Any]) -> str:
+    changed = ", ".join(result["changed"]) if result["changed"] else "nothing changed"
+    return f"reloaded {result['source']}: {changed}"
 
 
-def _render_status(out: Console, status: StatusResult) -> None:
-    head = Table.grid(padding=(0, 2))
-    head.add_column(style="dim")
-    head.add_column()
-    head.add_row("machine", status.machine)
-    head.add_row("state", _state(status.state))
-    if status.reason:
-        head.add_row("reason", Text(status.reason, style="red"))
-    head.add_row("allowed", ", ".join(status.allowed) or "nothing")
-    if status.job:
-        job = status.job
-        head.add_row(
-            "job",
-            f"{job.name}: {job.progress:.1%}, {_clock(job.elapsed_s)} of {_clock(job.duration_s)}, "
-            f"speed factor {job.speed_factor:g}, rate {job.rate:+.2f}",
-        )
+def _loop_table(loop: dict[str, Any]) -> str:
+    period = loop["period_us"]
+    rows = [[what, *(_us(loop[f"{what}_{p}_us"], period) for p in ("p50", "p99", "max"))]
+            for what in ("lateness", "work")]
+    return _table(
+        f"loop {loop['rate_hz']:g} Hz, period {period:,.0f} µs ({loop['event_loop']})", ("", "p50", "p99", "max"),
+        rows, "lrrr",
+        f"{loop['ticks']:,} ticks, {loop['late_ticks']:,} late, {loop['skipped_ticks']:,} skipped; "
+        f"gc {loop['gc_collections']:,} between ticks, {loop['gc_in_tick']:,} inside; "
+        f"wakes {loop.get('spin_us', 0.0):,.0f} µs early (timer p99 {loop.get('wake_p99_us', 0.0):,.0f} µs late)")
+
+
+def _render_status(status: dict[str, Any]) -> str:
+    head = [("machine", status["machine"]), ("state", status["state"])]
+    if status["reason"]:
+        head.append(("reason", status["reason"]))
+    head.append(("allowed", ", ".join(status["allowed"]) or "nothing"))
+    if job := status["job"]:
+        head.append(("job", f"{job['name']}: {job['progress']:.1%}, {_clock(job['elapsed_s'])} of "
+                            f"{_clock(job['duration_s'])}, speed factor {job['speed_factor']:g}, "
+                            f"rate {job['rate']:+.2f}"))
     else:
-        head.add_row("job", "none loaded")
-    loaded = datetime.fromtimestamp(status.settings.loaded_at).strftime("%Y-%m-%d %H:%M:%S")
-    head.add_row("settings", f"{status.settings.source} (loaded {loaded})")
-    if status.settings.last_error:
-        head.add_row("last reload", Text(f"refused: {status.settings.last_error}", style="red"))
-    for key, value in status.planner.items():
-        head.add_row(f"planner {key}", _plain(value))
-    head.add_row("uptime", _clock(status.uptime_s))
-    out.print(head)
-
-    out.print(_loop_table(status.loop))
-
-    axes = Table(title="axes")
-    for heading in ("axis", "setpoint", "velocity", "feedback", "unit"):
-        axes.add_column(heading, justify="left" if heading in ("axis", "unit") else "right")
-    for axis in status.axes:
-        feedback = "—" if axis.feedback is None else f"{axis.feedback:.4f}"
-        axes.add_row(axis.name, f"{axis.setpoint:.4f}", f"{axis.velocity:.4f}", feedback, axis.unit)
-    out.print(axes)
-
-    transports = Table(title="transports")
-    for heading in ("transport", "kind", "state", "reason", "max rate"):
-        transports.add_column(heading)
-    for transport in status.transports:
-        rate = "no wire" if transport.max_rate_hz is None else f"{transport.max_rate_hz:,.0f} Hz"
-        transports.add_row(transport.name, transport.kind, transport.state, transport.reason or "", rate)
-    budgets = [f"{t.name}: {t.wire_budget}" for t in status.transports if t.wire_budget]
-    transports.caption = "\n".join(budgets) or None
-    out.print(transports)
+        head.append(("job", "none loaded"))
+    settings = status["settings"]
+    loaded = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(settings["loaded_at"]))
+    head.append(("settings", f"{settings['source']} (loaded {loaded})"))
+    if settings["last_error"]:
+        head.append(("last reload", f"refused: {settings['last_error']}"))
+    head += [(f"planner {key}", _plain(value)) for key, value in status["planner"].items()]
+    head.append(("uptime", _clock(status["uptime_s"])))
+    width = max(len(label) for label, _ in head)
+    axes = _table("axes", ("axis", "setpoint", "velocity", "feedback", "unit"), [
+        [a["name"], f"{a['setpoint']:.4f}", f"{a['velocity']:.4f}",
+         "—" if a["feedback"] is None else f"{a['feedback']:.4f}", a["unit"]] for a in status["axes"]], "lrrrl")
+    transports = status["transports"]
+    budgets = [f"{t['name']}: {t['wire_budget']}" for t in transports if t.get("wire_budget")]
+    links = _table("transports", ("transport", "kind", "state", "reason", "max rate"), [
+        [t["name"], t["kind"], t["state"], t["reason"] or "",
+         "no wire" if t.get("max_rate_hz") is None else f"{t['max_rate_hz']:,.0f} Hz"] for t in transports],
+        "lllll", "\n".join(budgets) or None)
+    return "\n\n".join(["\n".join(f"{label:<{width}}  {value}" for label, value in head),
+                        _loop_table(status["loop"]), axes, links])
 
 
 # ----- commands ------------------------------------------------------------------------------------------------
@@ -217,14 +225,37 @@ def _no_params(_: argparse.Namespace) -> dict[str, Any]:
     return {}
 
 
-@dataclass(frozen=True)
-class _Rpc(Generic[M]):
-    """A command that is one call: build the params, print the typed result."""
+def _call(args: argparse.Namespace, method: str, params: dict[str, Any]) -> dict[str, Any]:
+    return connect.call(args.socket or client_socket_path(), method, params, timeout=args.timeout)
 
-    method: str
-    result: type[M]
-    render: Callable[[Console, M], None]
-    params: Params = _no_params
+
+class _Call:
+    """A command that is one call: build the params, print the reply. Made on a fresh blocking connection and
+    printed as plain text from the reply as it came, so it loads neither asyncio, the message models nor rich."""
+
+    def __init__(self, method: str, render: Callable[[dict[str, Any]], str], params: Params = _no_params) -> None:
+        self.method, self.render, self.params = method, render, params
+
+    def __call__(self, args: argparse.Namespace) -> int:
+        result = _call(args, self.method, self.params(args))
+        if args.json:
+            _dump_json(result)
+            return EXIT_OK
+        try:
+            text = self.render(result)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ProtocolError(f"reply to {self.method} does not match the protocol: {exc!r}") from None
+        print(text)
+        return EXIT_OK
+
+
+class _Rpc(Generic[M]):
+    """A command of another module that is one call whose reply a planner's model describes: build the params,
+    print the typed result with rich."""
+
+    def __init__(self, method: str, result: type[M], render: Callable[[Console, M], None],
+                 params: Params = _no_params) -> None:
+        self.method, self.result, self.render, self.params = method, result, render, params
 
     async def __call__(self, client: Client, args: argparse.Namespace, out: Console) -> int:
         result = await client.call_typed(self.method, self.params(args), self.result, timeout=args.timeout)
@@ -239,6 +270,8 @@ class _ProgressView:
     """A live bar of the job with the machine state, speed factor and loop lateness."""
 
     def __init__(self, out: Console) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn
+
         self.progress = Progress(
             TextColumn("{task.fields[state]:<9}", markup=False),
             TextColumn("{task.description}", markup=False),
@@ -277,6 +310,11 @@ def _status_view(out: Console, as_json: bool) -> Iterator[Callable[[StatusResult
 
 async def _follow(client: Client, args: argparse.Namespace, out: Console, *, start: bool) -> int:
     """Show the status stream; with ``start``, start the job and return when it has ended."""
+    from rich.text import Text
+
+    from tether.protocol.client import parse
+    from tether.protocol.messages import StatusResult, TransitionResult
+
     # Subscribe first so that even a job that ends at once is seen ending.
     async with await client.subscribe(["status"], args.rate, timeout=args.timeout) as subscription:
         before = None
@@ -304,13 +342,15 @@ async def _follow(client: Client, args: argparse.Namespace, out: Console, *, sta
     return EXIT_OK
 
 
-_START = _Rpc("start", TransitionResult, _render_transition)
+async def _follow_start(client: Client, args: argparse.Namespace, out: Console) -> int:
+    return await _follow(client, args, out, start=True)
 
 
-async def _start(client: Client, args: argparse.Namespace, out: Console) -> int:
-    if args.follow:
-        return await _follow(client, args, out, start=True)
-    return await _START(client, args, out)
+_START = _Call("start", _render_transition)
+
+
+def _start(args: argparse.Namespace) -> int:
+    return _connected(args, _follow_start) if args.follow else _START(args)
 
 
 async def _watch(client: Client, args: argparse.Namespace, out: Console) -> int:
@@ -318,6 +358,8 @@ async def _watch(client: Client, args: argparse.Namespace, out: Console) -> int:
 
 
 async def _subscribe(client: Client, args: argparse.Namespace, out: Console) -> int:
+    from rich.text import Text
+
     async with await client.subscribe(args.topics, args.rate, timeout=args.timeout) as subscription:
         counter: Iterable[int] = itertools.count() if args.count is None else range(args.count)
         for _ in counter:
@@ -331,23 +373,25 @@ async def _subscribe(client: Client, args: argparse.Namespace, out: Console) -> 
     return EXIT_OK
 
 
-async def _ping(client: Client, args: argparse.Namespace, out: Console) -> int:
+def _ping(args: argparse.Namespace) -> int:
     sent = time.perf_counter()
-    result = await client.call_typed("ping", {}, PingResult, timeout=args.timeout)
+    result = _call(args, "ping", {})
     round_trip_ms = (time.perf_counter() - sent) * 1e3
     if args.json:
-        _print_json(out, {**result.model_dump(mode="json"), "round_trip_ms": round_trip_ms})
+        _dump_json({**result, "round_trip_ms": round_trip_ms})
     else:
-        out.print(f"tetherd answered in {round_trip_ms:.2f} ms")
+        print(f"tetherd answered in {round_trip_ms:.2f} ms")
     return EXIT_OK
 
 
-async def _call(client: Client, args: argparse.Namespace, out: Console) -> int:
-    _print_json(out, await client.call(args.method, args.params, timeout=args.timeout))
+def _call_any(args: argparse.Namespace) -> int:
+    _dump_json(_call(args, args.method, args.params))
     return EXIT_OK
 
 
 def _schema(args: argparse.Namespace, out: Console) -> int:
+    from tether.protocol.messages import METHODS, schema_of
+
     _print_json(out, schema_of(METHODS).model_dump(mode="json"))
     return EXIT_OK
 
@@ -433,29 +477,61 @@ def _add_global_options(parser: argparse.ArgumentParser, *, top: bool) -> None:
     )
 
 
+class _CommandParser(argparse.ArgumentParser):
+    """The parser of a command. An ``EXTENSIONS`` command's parser starts empty, with ``load`` set: its module is
+    imported, and adds the arguments, only when the command is parsed (``tetherctl walk ...``)."""
+
+    load: Callable[[], None] | None = None
+
+    def parse_known_args(self, args: Iterable[str] | None = None, namespace: Any = None) -> tuple[Any, list[str]]:
+        if self.load is not None:
+            load, self.load = self.load, None
+            load()
+        return super().parse_known_args(args, namespace)
+
+
 def command_group(parent: argparse.ArgumentParser, dest: str) -> CommandFactory:
     """Subcommands of ``parent`` (the top parser, or a command with its own, such as ``tetherctl lidar plot``):
-    returns ``command(name, help, run=None, offline=None)``, which adds one and returns its parser."""
+    returns ``command(name, help=None, run=None, offline=None, plain=None)``, which adds one (or fills the parser
+    made for an ``EXTENSIONS`` command, whose help it takes when none is given) and returns its parser. A command
+    runs one of: ``plain(args)``; ``run(client, args, out)`` on an asyncio connection with a rich console;
+    ``offline(args, out)``."""
     subcommands = parent.add_subparsers(dest=dest, required=True, metavar="COMMAND")
 
-    def command(name: str, help: str, run: Runner | None = None, offline: Offline | None = None
-                ) -> argparse.ArgumentParser:
-        sub = subcommands.add_parser(name, help=help, description=help)
-        _add_global_options(sub, top=False)
-        sub.set_defaults(run=run, offline=offline)
+    def command(name: str, help: str | None = None, run: Runner | None = None, offline: Offline | None = None,
+                plain: Plain | None = None) -> argparse.ArgumentParser:
+        sub = subcommands.choices.get(name)
+        if sub is None:
+            help = help or next((names[name] for names in EXTENSIONS.values() if name in names), None)
+            if help is None:
+                raise ValueError(f"command {name!r} needs its help (it is not one of EXTENSIONS)")
+            sub = subcommands.add_parser(name, help=help, description=help)
+            _add_global_options(sub, top=False)
+        sub.set_defaults(run=run, offline=offline, plain=plain)
         return sub
 
     return command
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="tetherctl",
-        description="Control tetherd, the motion-control daemon.",
-        epilog="exit codes: 0 ok, 1 error reply or failed job, 2 usage, 3 cannot reach the daemon",
-    )
-    _add_global_options(parser, top=True)
-    command = command_group(parser, "command")
+def _extension(command: CommandFactory, module: str, names: dict[str, str]) -> None:
+    """The empty parsers of a module's commands: parsing any of them imports the module, which fills them all."""
+    parsers = [command(name, help) for name, help in names.items()]
+
+    def load() -> None:
+        import importlib
+
+        for parser in parsers:
+            assert isinstance(parser, _CommandParser)
+            parser.load = None
+        importlib.import_module(module).register(command)
+
+    for parser in parsers:
+        assert isinstance(parser, _CommandParser)
+        parser.load = load
+
+
+def _definitions(command: CommandFactory) -> list[tuple[Sequence[str], Callable[[], object]]]:
+    """What defines each command, in the order the help lists them: (the commands it defines, the definition)."""
 
     def rate_option(sub: argparse.ArgumentParser) -> None:
         sub.add_argument(
@@ -466,105 +542,162 @@ def build_parser() -> argparse.ArgumentParser:
             help=f"samples a second (default {DEFAULT_RATE_HZ:g})",
         )
 
+    def one_call(name: str, render: Callable[[dict[str, Any]], str], params: Params = _no_params,
+                 method: str | None = None, help: str | None = None) -> argparse.ArgumentParser:
+        method = method or name
+        return command(name, help or SUMMARIES[method], plain=_Call(method, render, params))
+
     def transition(name: str, params: Params = _no_params) -> argparse.ArgumentParser:
-        return command(name, METHODS[name].summary, _Rpc(name, TransitionResult, _render_transition, params))
+        return one_call(name, _render_transition, params)
 
-    command("ping", METHODS["ping"].summary, _ping)
-    command("status", METHODS["status"].summary, _Rpc("status", StatusResult, _render_status))
+    def load() -> None:
+        sub = one_call("load", _render_job, lambda a: {"path": os.path.abspath(a.file), "name": a.name})
+        sub.add_argument("file", metavar="FILE", help="program file (sent as an absolute path; the daemon reads it)")
+        sub.add_argument("--name", help="job name (default: chosen by the daemon)")
 
-    load = command(
-        "load",
-        METHODS["load"].summary,
-        _Rpc("load", JobInfo, _render_job, lambda a: {"path": os.path.abspath(a.file), "name": a.name}),
+    def start() -> None:
+        sub = command("start", SUMMARIES["start"], plain=_start)
+        sub.add_argument(
+            "--follow", action="store_true",
+            help="show progress until the job ends; exit 1 if it ends in fault or estop"
+        )
+        rate_option(sub)
+
+    def resume() -> None:
+        sub = transition("resume", lambda a: {"from_journal": a.from_journal})
+        sub.add_argument("--from-journal", action="store_true", help="continue an interrupted job from its journal")
+
+    def estop() -> None:
+        sub = transition("estop", lambda a: {} if a.reason is None else {"reason": a.reason})
+        sub.add_argument("--reason", help="recorded as the machine's reason")
+
+    def set_() -> None:
+        sub = one_call("set", _render_set, lambda a: {"path": a.path, "value": a.value})
+        sub.add_argument("path", metavar="PATH", help="speed_factor, or a dotted settings field such as logging.level")
+        sub.add_argument("value", metavar="VALUE", type=json_or_string, help="JSON if it parses, else a string")
+
+    def speed() -> None:
+        sub = one_call("speed", _render_set, lambda a: {"path": "speed_factor", "value": a.factor}, method="set",
+                       help="set the speed factor")
+        sub.add_argument("factor", metavar="FACTOR", type=_finite_float)
+
+    def subscribe() -> None:
+        sub = command("subscribe", "print topic samples as they arrive", _subscribe)
+        sub.add_argument("topics", metavar="TOPIC", nargs="+", help=", ".join(TOPICS))
+        rate_option(sub)
+        sub.add_argument("--count", metavar="N", type=_positive_int, help="exit after N samples")
+
+    def watch() -> None:
+        rate_option(command("watch", "live view of the machine until Ctrl-C", _watch))
+
+    def schema() -> None:
+        command("schema", "print the JSON Schema of every message (no daemon needed; `call schema` asks the "
+                "daemon, planner methods included)", offline=_schema)
+
+    def call() -> None:
+        sub = command("call", "call any method, such as one a planner adds", plain=_call_any)
+        sub.add_argument("method", metavar="METHOD")
+        sub.add_argument(
+            "params", metavar="JSON", nargs="?", type=_json_object, default={},
+            help="params as a JSON object (default {})"
+        )
+
+    definitions: list[tuple[Sequence[str], Callable[[], object]]] = [
+        (["ping"], lambda: command("ping", SUMMARIES["ping"], plain=_ping)),
+        (["status"], lambda: one_call("status", _render_status)),
+        (["load"], load),
+        (["start"], start),
+        (["pause"], lambda: transition("pause")),
+        (["resume"], resume),
+        (["reverse"], lambda: transition("reverse")),
+        (["stop"], lambda: transition("stop")),
+        (["estop"], estop),
+        (["clear"], lambda: transition("clear")),
+        (["set"], set_),
+        (["speed"], speed),
+        (["settings"], lambda: one_call("settings", _render_settings, method="settings.get")),
+        (["reload"], lambda: one_call("reload", _render_reload)),
+        (["subscribe"], subscribe),
+        (["watch"], watch),
+        (["schema"], schema),
+    ]
+    for module, names in EXTENSIONS.items():
+        definitions.append((list(names), functools.partial(_extension, command, module, names)))
+    definitions.append((["call"], call))
+    return definitions
+
+
+def _command_word(argv: Sequence[str]) -> str | None:
+    """The command ``argv`` names, found as the full parser will find it (after the global options), or None
+    when there is none or the global options are wrong (the full parser then says what is wrong)."""
+    scan = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    _add_global_options(scan, top=True)
+    scan.add_argument("command", nargs="?")
+    try:
+        word: str | None = scan.parse_known_args(argv)[0].command
+    except argparse.ArgumentError:
+        return None
+    return word
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """tetherctl's parser. With ``only``, a command it has, that command alone is defined: making each
+    command's parser costs more than a one-call command does (argparse looks up translations for each)."""
+    parser = _CommandParser(
+        prog="tetherctl",
+        description="Control tetherd, the motion-control daemon.",
+        epilog="exit codes: 0 ok, 1 error reply or failed job, 2 usage, 3 cannot reach the daemon",
     )
-    load.add_argument("file", metavar="FILE", help="program file (sent as an absolute path; the daemon reads it)")
-    load.add_argument("--name", help="job name (default: chosen by the daemon)")
-
-    start = command("start", METHODS["start"].summary, _start)
-    start.add_argument(
-        "--follow", action="store_true", help="show progress until the job ends; exit 1 if it ends in fault or estop"
-    )
-    rate_option(start)
-
-    transition("pause")
-    resume = transition("resume", lambda a: {"from_journal": a.from_journal})
-    resume.add_argument("--from-journal", action="store_true", help="continue an interrupted job from its journal")
-    transition("reverse")
-    transition("stop")
-    estop = transition("estop", lambda a: {} if a.reason is None else {"reason": a.reason})
-    estop.add_argument("--reason", help="recorded as the machine's reason")
-    transition("clear")
-
-    set_ = command(
-        "set", METHODS["set"].summary, _Rpc("set", SetResult, _render_set, lambda a: {"path": a.path, "value": a.value})
-    )
-    set_.add_argument("path", metavar="PATH", help="speed_factor, or a dotted settings field such as logging.level")
-    set_.add_argument("value", metavar="VALUE", type=json_or_string, help="JSON if it parses, else a string")
-
-    speed = command(
-        "speed",
-        "set the speed factor",
-        _Rpc("set", SetResult, _render_set, lambda a: {"path": "speed_factor", "value": a.factor}),
-    )
-    speed.add_argument("factor", metavar="FACTOR", type=_finite_float)
-
-    command("settings", METHODS["settings.get"].summary, _Rpc("settings.get", SettingsGetResult, _render_settings))
-    command("reload", METHODS["reload"].summary, _Rpc("reload", ReloadResult, _render_reload))
-
-    subscribe = command("subscribe", "print topic samples as they arrive", _subscribe)
-    subscribe.add_argument("topics", metavar="TOPIC", nargs="+", help=", ".join(TOPICS))
-    rate_option(subscribe)
-    subscribe.add_argument("--count", metavar="N", type=_positive_int, help="exit after N samples")
-
-    watch = command("watch", "live view of the machine until Ctrl-C", _watch)
-    rate_option(watch)
-
-    command(
-        "schema",
-        "print the JSON Schema of every message (no daemon needed; "
-        "`call schema` asks the daemon, planner methods included)",
-        offline=_schema,
-    )
-
-    for module in COMMAND_MODULES:
-        importlib.import_module(module).register(command)
-
-    call = command("call", "call any method, such as one a planner adds", _call)
-    call.add_argument("method", metavar="METHOD")
-    call.add_argument(
-        "params", metavar="JSON", nargs="?", type=_json_object, default={}, help="params as a JSON object (default {})"
-    )
+    _add_global_options(parser, top=True)
+    definitions = _definitions(command_group(parser, "command"))
+    chosen = [d for d in definitions if only in d[0]] or definitions
+    for _, define in chosen:
+        define()
     return parser
 
 
 # ----- main ----------------------------------------------------------------------------------------------------
 
 
-async def _connected(args: argparse.Namespace, out: Console) -> int:
-    run: Runner = args.run
-    async with await Client.connect(args.socket or client_socket_path()) as client:
-        return await run(client, args, out)
+def _console() -> Console:
+    from rich.console import Console
+
+    return Console(markup=False)  # no markup: messages and names from the daemon must print as they are
+
+
+def _connected(args: argparse.Namespace, run: Runner) -> int:
+    """``run`` on an asyncio connection, with a rich console."""
+    import asyncio
+
+    from tether.protocol.client import Client
+
+    async def connected() -> int:
+        async with await Client.connect(args.socket or client_socket_path()) as client:
+            return await run(client, args, _console())
+
+    return asyncio.run(connected())
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(_command_word(argv)).parse_args(argv)
     except SystemExit as exc:  # --help or a usage error (2): return the code like every other outcome
         return int(exc.code or 0)
-    # No markup: messages and names from the daemon must print as they are.
-    out, err = Console(markup=False), Console(stderr=True, markup=False)
     offline: Offline | None = args.offline
     if offline is not None:
-        return offline(args, out)
+        return offline(args, _console())
+    plain: Plain | None = args.plain
     try:
-        return asyncio.run(_connected(args, out))
+        return plain(args) if plain is not None else _connected(args, args.run)
     except KeyboardInterrupt:
         if getattr(args, "follow", False):
-            err.print("stopped following; the job goes on (`tetherctl pause`, `stop` or `estop` to halt it)")
+            print("stopped following; the job goes on (`tetherctl pause`, `stop` or `estop` to halt it)",
+                  file=sys.stderr)
         return EXIT_INTERRUPTED
     except (ConnectError, ConnectionLost) as exc:
-        _print_error(err, exc)
+        _print_error(exc)
         return EXIT_NO_DAEMON
     except (RpcError, ProtocolError, TimeoutError, JobFailed) as exc:
-        _print_error(err, exc)
+        _print_error(exc)
         return EXIT_ERROR

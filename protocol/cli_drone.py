@@ -116,7 +116,7 @@ async def _set_command(client: Client, args: argparse.Namespace, out: Console) -
 
 
 def register(command: cli.CommandFactory) -> None:
-    drone = cli.command_group(command("drone", "drone planner: fly, hold, land, change the flight"), "drone_command")
+    drone = cli.command_group(command("drone"), "drone_command")
     fly = drone("fly", "fly: load and start a flight (idle), start (ready), resume (held) or change it (flying)",
                 _fly)
     _add_flight_flags(fly)

@@ -77,10 +77,10 @@ def _ik(args: argparse.Namespace, out: Console) -> int:
 
 
 def register(command: CommandFactory) -> None:
-    walk = command("walk", "walk in a direction, or stop walking (the robot stays under live control)",
-                   _Rpc("walk", VelocityReply, _render_velocity,
-                        lambda a: {"direction": a.direction, "speed_mm_s": a.speed, "yaw_rate_rad_s": a.yaw_rate,
-                                   **({"gait": a.gait} if a.gait else {})}))
+    walk = command("walk", run=_Rpc(
+        "walk", VelocityReply, _render_velocity,
+        lambda a: {"direction": a.direction, "speed_mm_s": a.speed, "yaw_rate_rad_s": a.yaw_rate,
+                   **({"gait": a.gait} if a.gait else {})}))
     walk.add_argument("direction", choices=list(DIRECTIONS))
     walk.add_argument("--speed", metavar="MM_S", type=_finite_float, default=DEFAULT_SPEED_MM_S,
                       help=f"for forward, backward, left, right (default {DEFAULT_SPEED_MM_S:g})")
@@ -88,33 +88,30 @@ def register(command: CommandFactory) -> None:
                       help=f"for the turns (default {DEFAULT_YAW_RATE_RAD_S:g})")
     walk.add_argument("--gait", choices=["creep", "trot"], help="default: the settings' gait")
 
-    move = command("move", "walk with a body velocity",
-                   _Rpc("move", VelocityReply, _render_velocity,
-                        lambda a: {"vx_mm_s": a.vx, "vy_mm_s": a.vy, "yaw_rad_s": a.yaw,
-                                   **({"gait": a.gait} if a.gait else {})}))
+    move = command("move", run=_Rpc(
+        "move", VelocityReply, _render_velocity,
+        lambda a: {"vx_mm_s": a.vx, "vy_mm_s": a.vy, "yaw_rad_s": a.yaw, **({"gait": a.gait} if a.gait else {})}))
     move.add_argument("--vx", metavar="MM_S", type=_finite_float, default=0.0, help="forward")
     move.add_argument("--vy", metavar="MM_S", type=_finite_float, default=0.0, help="to the left")
     move.add_argument("--yaw", metavar="RAD_S", type=_finite_float, default=0.0, help="anticlockwise from above")
     move.add_argument("--gait", choices=["creep", "trot"])
 
-    reach = command("reach", "move one foot to a point (mm, body frame); the other feet hold",
-                    _Rpc("reach", ReachReply, _render_reach,
-                         lambda a: {"leg": a.leg, "x_mm": a.x, "y_mm": a.y, "z_mm": a.z}))
+    reach = command("reach", run=_Rpc("reach", ReachReply, _render_reach,
+                                      lambda a: {"leg": a.leg, "x_mm": a.x, "y_mm": a.y, "z_mm": a.z}))
     reach.add_argument("leg", metavar="LEG")
     for name in ("x", "y", "z"):
         reach.add_argument(name, metavar=name.upper(), type=_finite_float)
 
-    pose = command("pose", "stand, sit or rest; optionally a body height and tilt",
-                   _Rpc("pose", PoseReply, _render_pose,
-                        lambda a: {"name": a.name, "roll_rad": a.roll, "pitch_rad": a.pitch,
-                                   **({"height_mm": a.height} if a.height is not None else {})}))
+    pose = command("pose", run=_Rpc(
+        "pose", PoseReply, _render_pose,
+        lambda a: {"name": a.name, "roll_rad": a.roll, "pitch_rad": a.pitch,
+                   **({"height_mm": a.height} if a.height is not None else {})}))
     pose.add_argument("name", choices=["stand", "sit", "rest"])
     pose.add_argument("--height", metavar="MM", type=_finite_float, help="body height (default: the pose's)")
     pose.add_argument("--roll", metavar="RAD", type=_finite_float, default=0.0)
     pose.add_argument("--pitch", metavar="RAD", type=_finite_float, default=0.0)
 
-    ik = command("ik", "solve one leg offline (no daemon): angles, joints and foot for a target in mm, body frame; "
-                 "exit 1 when it cannot be reached", offline=_ik)
+    ik = command("ik", offline=_ik)
     ik.add_argument("leg", metavar="LEG")
     for name in ("x", "y", "z"):
         ik.add_argument(name, metavar=name.upper(), type=_finite_float)

@@ -99,7 +99,7 @@ def _render_trims(out: Console, result: Any) -> None:
 
 
 def register(command: CommandFactory) -> None:
-    plan = command("plan", "preflight a G-code file offline: time, cable ranges and speeds, violations", offline=_plan)
+    plan = command("plan", offline=_plan)
     plan.add_argument("file", metavar="FILE")
     plan.add_argument("--config", metavar="SETTINGS", required=True, help="the machine's settings file")
     plan.add_argument("--rate", metavar="HZ", type=float, help="sample rate of the cable check (default: the "
@@ -112,7 +112,7 @@ def register(command: CommandFactory) -> None:
                    lambda a: {"cable": a.cable, "mm": a.mm, "relative": not a.set})
         return await rpc(client, args, out)
 
-    trim = command("trim", "trim a cable's length during a job (ramped within its limits)", run_trim)
+    trim = command("trim", run=run_trim)
     trim.add_argument("cable", metavar="CABLE")
     trim.add_argument("mm", metavar="MM", type=_finite_float, help="change in mm (+ longer, - shorter)")
     trim.add_argument("--set", action="store_true", help="set the trim to MM instead of adding to it")

@@ -41,8 +41,7 @@ async def _plot(client: Client, args: argparse.Namespace, out: Console) -> int:
 
 
 def register(command: cli.CommandFactory) -> None:
-    lidar = cli.command_group(command("lidar", "lidar planner: live range and speed, plots of the scan"),
-                              "lidar_command")
+    lidar = cli.command_group(command("lidar"), "lidar_command")
     lidar_set = lidar("set", "change the beam range and head speed now",
                       cli._Rpc("lidar.set", LidarSettingsResult, _render_settings, _set_params))
     lidar_set.add_argument("--range-mm", type=cli._positive_float, metavar="MM")

@@ -93,7 +93,7 @@ def _scenario_json(r: Result) -> dict[str, Any]:
 
 
 def register(command: CommandFactory) -> None:
-    sim = command_group(command("sim", "physics simulation of a legged robot (offline, no daemon)"), "sim_command")
+    sim = command_group(command("sim"), "sim_command")
     report = sim("report", "run the physics scenarios (stand, walk 1 m with each gait and speed, turn 90 deg) and "
                  "print what the servos must deliver", offline=_report)
     report.add_argument("--config", required=True, metavar="FILE",

@@ -61,8 +61,8 @@ async def _inject(client: Client, args: argparse.Namespace, out: Console) -> int
 
 
 def register(command: CommandFactory) -> None:
-    command("faults", "list the faults simulated devices can show (tetherd --sim)", _faults)
-    inject = command("inject", "make a simulated device show a fault (tetherd --sim); `clear` ends them", _inject)
+    command("faults", run=_faults)
+    inject = command("inject", run=_inject)
     inject.add_argument("transport", metavar="TRANSPORT", help="a simulated transport, as named in the settings")
     inject.add_argument("fault", metavar="FAULT", help="a fault `tetherctl faults` lists, or clear")
     inject.add_argument("--address", type=_address, help="the device (a CAN node id, a channel); default: all")

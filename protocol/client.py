@@ -1,7 +1,8 @@
 """The asyncio client of tetherd's socket, used by tetherctl and the tests.
 
 One connection carries many concurrent calls: a background reader matches replies to calls by id (they may
-arrive out of order) and hands notifications to the subscription they belong to.
+arrive out of order) and hands notifications to the subscription they belong to. Where the socket is and the
+errors of a connection live in tether.protocol.connect (with a blocking one-call client), and are re-exported here.
 """
 
 from __future__ import annotations
@@ -18,56 +19,25 @@ from typing import Any, Self, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
+from tether.protocol.connect import (
+    ConnectError,
+    ConnectionLost,
+    ProtocolError,
+    client_socket_path,
+    default_socket_path,
+    reply_result,
+)
 from tether.protocol.errors import RpcError
 from tether.protocol.framing import DEFAULT_MAX_FRAME_BYTES, FrameTooLarge, decode, encode, read_frame
 from tether.protocol.messages import METHODS, Notification, SubscribeParams, SubscribeResult
 
+__all__ = ["Client", "ConnectError", "ConnectionLost", "ProtocolError", "Subscription", "client_socket_path",
+           "default_socket_path", "parse"]
+
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
 
-SYSTEM_SOCKET = "/run/tether/tether.sock"
 DEFAULT_QUEUE_SIZE = 256
-
-
-def default_socket_path() -> str:
-    """The socket to use when none is given: $TETHER_SOCKET, else the system or the per-user socket."""
-    if env := os.environ.get("TETHER_SOCKET"):
-        return env
-    # root talks to the system service; a user's own `tetherd --sim` listens in their runtime directory.
-    if os.geteuid() == 0:
-        return SYSTEM_SOCKET
-    if runtime := os.environ.get("XDG_RUNTIME_DIR"):
-        return os.path.join(runtime, "tether.sock")
-    return SYSTEM_SOCKET
-
-
-def client_socket_path() -> str:
-    """The socket a client connects to when none is given: as ``default_socket_path``, except that a user whose
-    own daemon is not running (no socket in their runtime folder) reaches the system service."""
-    path = default_socket_path()
-    if os.environ.get("TETHER_SOCKET") or os.path.exists(path):
-        return path
-    return SYSTEM_SOCKET
-
-
-class ConnectError(Exception):
-    """The daemon's socket could not be reached."""
-
-    def __init__(self, path: str, cause: OSError) -> None:
-        self.path = path
-        super().__init__(
-            f"cannot connect to tetherd at {path}: {cause.strerror or cause}\n"
-            "is the daemon running? start it with `tetherd --sim --config FILE` or `systemctl start tetherd`,\n"
-            "or give its socket with --socket PATH or TETHER_SOCKET"
-        )
-
-
-class ConnectionLost(Exception):
-    """The connection ended before the reply (or the subscription's end) arrived."""
-
-
-class ProtocolError(Exception):
-    """The daemon sent a reply that does not match the protocol."""
 
 
 def parse(model: type[M], data: Any, what: str) -> M:
@@ -85,13 +55,6 @@ def _params_json(params: dict[str, Any] | BaseModel | None) -> dict[str, Any]:
     if isinstance(params, BaseModel):
         return params.model_dump(mode="json")
     return params
-
-
-def _rpc_error(error: Any) -> Exception:
-    match error:
-        case {"code": int(code), "message": str(message)}:
-            return RpcError(code, message, error.get("data"))
-    return ProtocolError(f"malformed error reply: {error!r:.200}")
 
 
 class _ClosedOnExit(ABC):
@@ -306,17 +269,10 @@ class Client(_ClosedOnExit):
         if entry is None or entry[0].done():
             return
         future, on_result = entry
-        result = message.get("result")
-        if "error" in message:
-            future.set_exception(_rpc_error(message["error"]))
-        elif not isinstance(result, dict):
-            error = ProtocolError(f"result of call {request_id} is not an object: {result!r:.200}")
-            future.set_exception(error)
-        else:
-            try:
-                future.set_result(on_result(result))
-            except ProtocolError as exc:
-                future.set_exception(exc)
+        try:
+            future.set_result(on_result(reply_result(message)))
+        except (RpcError, ProtocolError) as exc:
+            future.set_exception(exc)
 
     def _fail(self, reason: str) -> None:
         """End every pending call and subscription: the connection is gone."""

@@ -12,6 +12,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from tether.protocol.states import Event, State
+from tether.protocol.summaries import SUMMARIES
 
 
 class Message(BaseModel):
@@ -216,25 +217,23 @@ class MethodSpec:
 
 
 METHODS: dict[str, MethodSpec] = {
-    "ping": MethodSpec(NoParams, PingResult, "read", "answer at once (latency check)"),
-    "status": MethodSpec(NoParams, StatusResult, "read", "state, job progress, loop timing, axes, transports"),
-    "load": MethodSpec(LoadParams, JobInfo, "control", "load a program; the machine becomes ready"),
-    "start": MethodSpec(NoParams, TransitionResult, "control", "run the loaded job"),
-    "pause": MethodSpec(NoParams, TransitionResult, "control", "decelerate along the path and hold"),
-    "resume": MethodSpec(ResumeParams, TransitionResult, "control", "continue forward"),
-    "reverse": MethodSpec(NoParams, TransitionResult, "control", "retrace the executed path backwards"),
-    "stop": MethodSpec(NoParams, TransitionResult, "control", "decelerate and end the job"),
-    "estop": MethodSpec(EstopParams, TransitionResult, "control", "stop at once; latched until clear"),
-    "clear": MethodSpec(NoParams, TransitionResult, "control", "leave fault or estop"),
-    "set": MethodSpec(SetParams, SetResult, "control", "change a live value (speed_factor, settings fields)"),
-    "settings.get": MethodSpec(NoParams, SettingsGetResult, "read", "the settings in force"),
-    "reload": MethodSpec(NoParams, ReloadResult, "control", "re-read the settings file"),
-    "subscribe": MethodSpec(SubscribeParams, SubscribeResult, "read", "receive topic samples as notifications"),
-    "unsubscribe": MethodSpec(UnsubscribeParams, Empty, "read", "end a subscription"),
-    "schema": MethodSpec(NoParams, SchemaResult, "read", "JSON Schema of every message"),
+    "ping": MethodSpec(NoParams, PingResult, "read", SUMMARIES["ping"]),
+    "status": MethodSpec(NoParams, StatusResult, "read", SUMMARIES["status"]),
+    "load": MethodSpec(LoadParams, JobInfo, "control", SUMMARIES["load"]),
+    "start": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["start"]),
+    "pause": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["pause"]),
+    "resume": MethodSpec(ResumeParams, TransitionResult, "control", SUMMARIES["resume"]),
+    "reverse": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["reverse"]),
+    "stop": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["stop"]),
+    "estop": MethodSpec(EstopParams, TransitionResult, "control", SUMMARIES["estop"]),
+    "clear": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["clear"]),
+    "set": MethodSpec(SetParams, SetResult, "control", SUMMARIES["set"]),
+    "settings.get": MethodSpec(NoParams, SettingsGetResult, "read", SUMMARIES["settings.get"]),
+    "reload": MethodSpec(NoParams, ReloadResult, "control", SUMMARIES["reload"]),
+    "subscribe": MethodSpec(SubscribeParams, SubscribeResult, "read", SUMMARIES["subscribe"]),
+    "unsubscribe": MethodSpec(UnsubscribeParams, Empty, "read", SUMMARIES["unsubscribe"]),
+    "schema": MethodSpec(NoParams, SchemaResult, "read", SUMMARIES["schema"]),
 }
-
-TOPICS = ("status", "setpoints", "feedback")
 
 
 def schema_of(methods: dict[str, MethodSpec]) -> SchemaResult:

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import json
 import os
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +16,7 @@ from typing import Any
 import pytest
 
 from tests.stub_server import StubServer, socket_path, status_sample, stub_in_thread
-from tether.protocol.cli import json_or_string, main
+from tether.protocol.cli import EXTENSIONS, command_group, json_or_string, main
 from tether.protocol.client import client_socket_path, default_socket_path
 from tether.protocol.messages import METHODS, Notification, StatusResult
 
@@ -246,3 +250,57 @@ def test_a_user_without_a_daemon_of_their_own_reaches_the_system_service(
     assert client_socket_path() == (str(own) if expected == "own" else expected)
     monkeypatch.setenv("TETHER_SOCKET", str(tmp_path / "named.sock"))  # a named socket is used even if absent
     assert client_socket_path() == str(tmp_path / "named.sock")
+
+
+# ----- what a command loads ------------------------------------------------------------------------------------
+
+#: Modules tetherctl --help and the one-call commands must not load: they cost more than the whole call.
+HEAVY = ("tether.planners", "numpy", "scipy", "rich", "pydantic", "tether.protocol.messages", "asyncio")
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["status"], ["status", "--json"]], ids=" ".join)
+def test_help_and_status_load_no_planner_numpy_scipy_rich_or_message_models(stub: StubServer,
+                                                                            argv: list[str]) -> None:
+    # A fresh interpreter, as the tetherctl script starts: which modules are loaded when main returns.
+    code = ("import sys\nfrom tether.protocol.cli import main\ncode = main(sys.argv[1:])\n"
+            "print('MODULES', *sys.modules, file=sys.stderr)\nsys.exit(code)")
+    done = subprocess.run([sys.executable, "-c", code, "--socket", stub.path, *argv], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert ("usage: tetherctl" if argv == ["--help"] else "stub") in done.stdout
+    modules = set(done.stderr.rsplit("MODULES", 1)[1].split())
+    assert "tether.protocol.cli" in modules
+    assert sorted(m for m in modules if any(m == h or m.startswith(h + ".") for h in HEAVY)) == []
+
+
+def test_a_status_reply_that_does_not_match_the_protocol_is_an_error(stub: StubServer, tetherctl: Tetherctl) -> None:
+    async def broken(connection: Any, request: dict[str, Any]) -> list[dict[str, Any]]:
+        return [{"jsonrpc": "2.0", "id": request["id"], "result": {"machine": "stub"}}]
+
+    stub._status = broken  # type: ignore[method-assign]
+    run = tetherctl("--socket", stub.path, "status")
+    assert run.code == 1
+    assert "reply to status does not match the protocol: KeyError('state')" in run.err
+
+
+def test_help_lists_every_command_and_a_modules_command_loads_its_module(tetherctl: Tetherctl) -> None:
+    top = tetherctl("--help")
+    assert top.code == 0
+    for names in EXTENSIONS.values():
+        for name, help in names.items():
+            assert name in top.out and help.split(";")[0][:40] in " ".join(top.out.split())
+    walk = tetherctl("walk", "--help")  # the gait module adds walk's arguments when walk is parsed
+    assert walk.code == 0 and "--yaw-rate" in walk.out and "forward" in walk.out
+
+
+@pytest.mark.parametrize("module", list(EXTENSIONS))
+def test_each_command_module_adds_exactly_the_commands_the_help_lists(module: str) -> None:
+    added: list[str] = []
+    inner = command_group(argparse.ArgumentParser(), "command")
+
+    def command(name: str, help: str | None = None, **kinds: Any) -> argparse.ArgumentParser:
+        added.append(name)
+        return inner(name, help or "(listed)", **kinds)
+
+    importlib.import_module(module).register(command)
+    assert added == list(EXTENSIONS[module])

@@ -1,0 +1,23 @@
+"""What each core method does, in one line, and the core topics: plain data, shared by the message registry
+(tether.protocol.messages.METHODS) and tetherctl's help, which must not load the message models to print it."""
+
+SUMMARIES: dict[str, str] = {
+    "ping": "answer at once (latency check)",
+    "status": "state, job progress, loop timing, axes, transports",
+    "load": "load a program; the machine becomes ready",
+    "start": "run the loaded job",
+    "pause": "decelerate along the path and hold",
+    "resume": "continue forward",
+    "reverse": "retrace the executed path backwards",
+    "stop": "decelerate and end the job",
+    "estop": "stop at once; latched until clear",
+    "clear": "leave fault or estop",
+    "set": "change a live value (speed_factor, settings fields)",
+    "settings.get": "the settings in force",
+    "reload": "re-read the settings file",
+    "subscribe": "receive topic samples as notifications",
+    "unsubscribe": "end a subscription",
+    "schema": "JSON Schema of every message",
+}
+
+TOPICS = ("status", "setpoints", "feedback")
