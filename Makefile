@@ -77,6 +77,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.loop
 	$(BIN)/python -m bench.socket
 	$(BIN)/python -m bench.wire
+	$(BIN)/python -m bench.cli
 	$(BIN)/python -m bench.gcode
 	$(BIN)/python -m bench.ik
 	$(BIN)/python -m bench.planners

@@ -97,7 +97,8 @@ def python_can_socketcan_send(sock: socket.socket) -> Callable[[can.Message], No
 
 async def can_case(ticks: int, raw_socket: bool) -> Case:
     axes = cable_axes(list(range(AXES)))
-    simulator = OdriveCanSimulator("bench", OdriveCanOptions(bitrate=1_000_000), axes)
+    # A loaded host may take a while to bring the 9 simulated nodes up: that is not what is measured here.
+    simulator = OdriveCanSimulator("bench", OdriveCanOptions(bitrate=1_000_000, startup_timeout_s=30.0), axes)
     options = await simulator.start()
     transport = (RawSocketTransport if raw_socket else OdriveCanTransport)("bench", options, axes)
     await transport.open()
@@ -177,14 +178,14 @@ CASES: dict[str, Callable[[int], Awaitable[Case]]] = {"odrive_can socketcan": so
 
 
 async def main(ticks: int) -> None:
-    print(f"{'case (9 axes, per tick)':<44}{'p50':>10}{'p99':>10}{'p50 of 1 kHz':>14}{'vs ours':>9}")
+    print(f"{'case (9 axes, per tick)':<50}{'p50':>10}{'p99':>10}{'p50 of 1 kHz':>14}{'vs ours':>9}")
     for build in CASES.values():
         case = await build(ticks)
         base = percentiles(case.ours.samples_ns)[0]
         print(f"[{case.transport}]")
         for row in (case.ours, *case.peers):
             p50, p99, _ = percentiles(row.samples_ns)
-            print(f"  {row.name:<42}{p50:>8.1f}us{p99:>8.1f}us{p50 / TICK_US:>14.1%}{p50 / base:>8.2f}x")
+            print(f"  {row.name:<48}{p50:>8.1f}us{p99:>8.1f}us{p50 / TICK_US:>14.1%}{p50 / base:>8.2f}x")
         verdict = "within" if base / TICK_US <= TARGET_SHARE else "over"
         print(f"  tether encode + send: {base / TICK_US:.1%} of a 1 kHz tick, {verdict} the {TARGET_SHARE:.0%} target")
         print(f"  wire: {case.wire}")
