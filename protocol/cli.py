@@ -49,10 +49,10 @@ DEFAULT_RATE_HZ = 10.0
 Params = Callable[[argparse.Namespace], dict[str, Any]]
 Runner = Callable[["Client", argparse.Namespace, "Console"], Awaitable[int]]
 Offline = Callable[[argparse.Namespace, "Console"], int]
-#: A command run without a connection of its own to set up (a one-call command, or one that picks its way).
+#: A command that sets up what it needs itself (a one-call command's blocking socket; start picks its way).
 Plain = Callable[[argparse.Namespace], int]
-#: ``command(name, help=None, run=None, offline=None)`` adds a subcommand and returns its parser; ``help`` may be
-#: left out for a command ``EXTENSIONS`` lists.
+#: ``command(name, help=None, run=None, offline=None, plain=None)`` adds a subcommand and returns its parser;
+#: ``help`` may be left out for a command ``EXTENSIONS`` lists (see command_group).
 CommandFactory = Callable[..., argparse.ArgumentParser]
 
 #: Commands other modules add (one machine kind or feature each), with their one-line help: the top-level help
@@ -78,17 +78,6 @@ EXTENSIONS: dict[str, dict[str, str]] = {
         "inject": "make a simulated device show a fault (tetherd --sim); `clear` ends them",
     },
     "tether.protocol.cli_physics": {"sim": "physics simulation of a legged robot (offline, no daemon)"},
-}
-
-STATE_STYLES = {
-    "idle": "dim",
-    "ready": "cyan",
-    "running": "bold green",
-    "paused": "yellow",
-    "reversing": "magenta",
-    "stopping": "yellow",
-    "fault": "bold red",
-    "estop": "bold white on red",
 }
 
 
