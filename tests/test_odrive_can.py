@@ -14,8 +14,19 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from tests.can_util import DBC, HOME_MM, TURNS_PER_MM, Rig, cable_axes, rig
-from tests.e2e_util import run
+from tests.can_util import (
+    DBC,
+    HOME_MM,
+    NOT_IN_DBC,
+    TURNS_PER_MM,
+    RawSocketBus,
+    Rig,
+    cable_axes,
+    rig,
+    strict_decode,
+)
+from tests.e2e_util import StartDaemon, allowing_programs, run, until
+from tests.gcode_util import SQUARE
 from tests.machine_util import EXAMPLES
 from tether.daemon.loop import TickInfo
 from tether.daemon.machine import Machine
@@ -25,6 +36,10 @@ from tether.daemon.state import Event, State
 from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import LinkState, TransportError, bound_axes
 from tether.daemon.transports.odrive_can import OdriveCanOptions, OdriveCanTransport
+from tether.protocol.client import Client
+
+#: Each test marked with it runs on python-can's virtual bus and on socketcan's path (the raw-socket stand-in).
+BUSES = pytest.mark.parametrize("raw_socket", [False, True], ids=["python-can", "socketcan"])
 
 
 def turns(mm: float) -> float:
@@ -41,14 +56,24 @@ async def drive(r: Rig, mm: float, mm_s: float, ticks: int = 1, dt: float = 0.00
 # ----- the wire format, against the DBC ------------------------------------------------------------------------
 
 
-@given(st.floats(-1e4, 1e4, width=32), st.floats(-100.0, 100.0))
-def test_set_input_pos_payload_matches_the_dbc(pos: float, vel: float) -> None:
-    payload = cs.encode_input_pos(np.array([pos]), np.array([vel]))
-    decoded = DBC.get_message_by_name("Set_Input_Pos").decode(payload)
+@given(st.floats(-1e4, 1e4, width=32), st.floats(-100.0, 100.0), st.integers(0, 8))
+def test_set_input_pos_payload_matches_the_dbc(pos: float, vel: float, offset: int) -> None:
+    buffer = bytearray(b"\xa5" * (offset + 8 + 3))
+    cs.pack_input_pos([(buffer, offset)], [pos], [vel])
+    assert buffer[:offset] + buffer[offset + 8:] == b"\xa5" * (offset + 3)  # in place, nothing else touched
+    payload = bytes(buffer[offset:offset + 8])
+    decoded = strict_decode(DBC.get_message_by_name("Set_Input_Pos"), payload)
     assert decoded["Input_Pos"] == pytest.approx(pos, rel=1e-6, abs=1e-6)
     # The int16 feed-forward counts thousandths and saturates at +-32.767 turns/s instead of wrapping.
     assert decoded["Vel_FF"] == pytest.approx(max(-32.767, min(32.767, round(vel * 1000) / 1000)), abs=1e-9)
     assert decoded["Torque_FF"] == 0
+    assert cs.decode_input_pos(payload) == pytest.approx((decoded["Input_Pos"], decoded["Vel_FF"], 0.0), abs=1e-12)
+
+
+@pytest.mark.parametrize(("vel", "count"), [(math.inf, 32767), (-math.inf, -32767), (math.nan, 0), (32.7675, 32767),
+                                            (0.0005, 0), (0.0015, 2), (-40.0, -32767)])
+def test_feed_forward_rounds_half_to_even_and_saturates(vel: float, count: int) -> None:
+    assert cs.feed_forward(vel) == count
 
 
 @given(st.integers(0, 0xFFFFFFFF), st.sampled_from(list(cs.AxisState)), st.booleans(), st.booleans(), st.booleans())
@@ -58,9 +83,21 @@ def test_heartbeat_round_trips_and_matches_the_dbc(error: int, state: int, motor
     data = cs.encode_heartbeat(hb)
     assert cs.decode_heartbeat(data) == hb
     # The DBC declares the state as 32 bits at bit 32; firmware 0.5.6 puts flags in bytes 5-7 (see its NOTICE).
-    decoded = DBC.get_message_by_name("Heartbeat").decode(data)
+    decoded = strict_decode(DBC.get_message_by_name("Heartbeat"), data)
     assert decoded["Axis_Error"] == error
     assert decoded["Axis_State"] & 0xFF == state
+
+
+@given(st.sampled_from(list(cs.AxisState)))
+def test_set_axis_state_is_the_dbcs_eight_bytes(state: int) -> None:
+    assert strict_decode(DBC.get_message_by_name("Set_Axis_State"), cs.encode_axis_state(state)) == {
+        "Axis_Requested_State": state}
+
+
+def test_the_commands_the_dbc_leaves_out_are_the_empty_ones_devices_md_documents() -> None:
+    # Estop and Clear_Errors carry no payload on firmware 0.5.x; every other command the transport sends is in the
+    # DBC, so the probe checks each frame's length against one of the two.
+    assert NOT_IN_DBC == {cs.Cmd.ESTOP: "Estop", cs.Cmd.CLEAR_ERRORS: "Clear_Errors"}
 
 
 def test_error_bits_are_named() -> None:
@@ -135,9 +172,29 @@ def test_firmware_06_is_another_protocol() -> None:
 # ----- start-up, setpoints, idle -------------------------------------------------------------------------------
 
 
-def test_start_up_clears_errors_sets_position_mode_then_closed_loop() -> None:
+def test_every_frame_of_a_session_has_the_length_the_vendor_documents() -> None:
     async def body() -> None:
-        async with rig([4, 5, 9]) as r:
+        async with rig([0, 1]) as r:  # start-up
+            await drive(r, HOME_MM + 1.0, 10.0, ticks=5)
+            r.simulator.inject("axis_error", 1, float(cs.AxisError.MOTOR_FAILED | cs.AxisError.ENCODER_FAILED))
+            await faulted(r)  # the transport asks for both error words
+            await asyncio.sleep(0.05)
+            r.transport.estop()
+            r.simulator.inject("clear")
+            await r.transport.recover()  # Clear_Errors again, then closed loop
+            await r.transport.close()
+            # the probe checks each frame's length (DBC, or devices.md for Estop and Clear_Errors) as it decodes
+            names = {d.name for d in r.probe.decoded()}
+            assert {"Clear_Errors", "Set_Controller_Mode", "Set_Axis_State", "Set_Input_Pos", "Estop",
+                    "Get_Motor_Error", "Get_Encoder_Error", "Heartbeat", "Get_Encoder_Estimates"} <= names
+
+    run(body())
+
+
+@BUSES
+def test_start_up_clears_errors_sets_position_mode_then_closed_loop(raw_socket: bool) -> None:
+    async def body() -> None:
+        async with rig([4, 5, 9], raw_socket=raw_socket) as r:
             assert r.transport.state is LinkState.ACTIVE
             for node in (4, 5, 9):
                 sent = [d for d in r.probe.decoded() if d.node == node and d.name != "Heartbeat"
@@ -152,9 +209,10 @@ def test_start_up_clears_errors_sets_position_mode_then_closed_loop() -> None:
     run(body())
 
 
-def test_each_tick_sends_one_set_input_pos_per_node_with_clamped_feed_forward() -> None:
+@BUSES
+def test_each_tick_sends_one_set_input_pos_per_node_with_clamped_feed_forward(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([1, 2]) as r:
+        async with rig([1, 2], raw_socket=raw_socket) as r:
             before = len(r.probe.decoded("Set_Input_Pos"))
             r.transport.write(np.array([1010.0, 990.0]), np.array([40.0, -10_000.0]), 0.004)
             await asyncio.sleep(0.05)
@@ -168,9 +226,10 @@ def test_each_tick_sends_one_set_input_pos_per_node_with_clamped_feed_forward() 
     run(body())
 
 
-def test_the_motors_follow_and_feedback_comes_back_in_mm() -> None:
+@BUSES
+def test_the_motors_follow_and_feedback_comes_back_in_mm(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([0, 1, 2]) as r:
+        async with rig([0, 1, 2], raw_socket=raw_socket) as r:
             for k in range(1, 101):
                 await drive(r, HOME_MM + 0.4 * k, 100.0)
             await drive(r, HOME_MM + 40.0, 0.0, ticks=25)
@@ -181,9 +240,10 @@ def test_the_motors_follow_and_feedback_comes_back_in_mm() -> None:
     run(body())
 
 
-def test_close_sets_every_node_idle() -> None:
+@BUSES
+def test_close_sets_every_node_idle(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([0, 7]) as r:
+        async with rig([0, 7], raw_socket=raw_socket) as r:
             await r.transport.close()
             idle = [d.node for d in r.probe.decoded("Set_Axis_State") if d.signals["Axis_Requested_State"] == 1]
             assert idle == [0, 7]
@@ -193,9 +253,10 @@ def test_close_sets_every_node_idle() -> None:
     run(body())
 
 
-def test_estop_sends_estop_frames_and_stops_writing() -> None:
+@BUSES
+def test_estop_sends_estop_frames_and_stops_writing(raw_socket: bool) -> None:
     async def body() -> None:
-        async with rig([0, 1]) as r:
+        async with rig([0, 1], raw_socket=raw_socket) as r:
             r.transport.estop()
             await asyncio.sleep(0.05)
             assert [d.node for d in r.probe.decoded("Estop")] == [0, 1]
@@ -208,6 +269,41 @@ def test_estop_sends_estop_frames_and_stops_writing() -> None:
             await r.transport.recover()
             assert r.transport.state is LinkState.ACTIVE
             assert [n.state for n in r.simulator.nodes] == [cs.AxisState.CLOSED_LOOP_CONTROL] * 2
+
+    run(body())
+
+
+def test_on_socketcan_the_setpoints_are_written_to_the_raw_socket_one_frame_a_write() -> None:
+    async def body() -> None:
+        async with rig([3, 4], raw_socket=True) as r:
+            bus = r.transport.bus
+            assert isinstance(bus, RawSocketBus)
+            before, decoded = bus.written, len(r.probe.decoded("Set_Input_Pos"))
+            for k in range(1, 4):
+                await drive(r, HOME_MM + k, 50.0)
+            await asyncio.sleep(0.05)
+            assert bus.written - before == 6  # 2 nodes, 3 ticks: every setpoint, and only setpoints, by the socket
+            sent = r.probe.decoded("Set_Input_Pos")[decoded:]
+            assert [(d.node, d.signals["Input_Pos"]) for d in sent[-2:]] == [
+                (3, pytest.approx(turns(HOME_MM + 3), rel=1e-6)), (4, pytest.approx(turns(HOME_MM + 3), rel=1e-6))]
+
+    run(body())
+
+
+def test_a_raw_socket_that_takes_no_more_frames_is_a_bus_fault() -> None:
+    async def body() -> None:
+        async with rig([0], raw_socket=True) as r:
+            bus = r.transport.bus
+            assert isinstance(bus, RawSocketBus)
+            bus.pause()
+            for _ in range(5000):  # one frame a tick, until the socket's queue is full
+                r.transport.write(np.array([HOME_MM]), np.array([0.0]), 0.004)
+                await asyncio.sleep(0)
+                if r.transport.state is LinkState.FAULTED:
+                    break
+            assert re.fullmatch(r"winches: bus error on virtual \S+: cannot send 0x00C: .*temporarily unavailable",
+                                r.transport.reason or ""), r.transport.reason
+            bus.resume()
 
     run(body())
 
@@ -384,7 +480,7 @@ def test_can_log_records_every_frame_in_candump_format(tmp_path: Path) -> None:
                                                         cs.Cmd.SET_AXIS_STATE, cs.Cmd.SET_INPUT_POS)}
     assert {f.arbitration_id for f in received} >= {cs.can_id(n, cs.Cmd.HEARTBEAT) for n in (0, 1)}
     last = [f for f in sent if f.arbitration_id == cs.can_id(0, cs.Cmd.SET_INPUT_POS)][-1]
-    decoded = DBC.get_message_by_name("Set_Input_Pos").decode(bytes(last.data))
+    decoded = strict_decode(DBC.get_message_by_name("Set_Input_Pos"), bytes(last.data))
     assert decoded["Input_Pos"] == pytest.approx(turns(HOME_MM + 1.0), rel=1e-6)
 
 
@@ -436,3 +532,51 @@ def test_any_frame_is_taken_or_faults_with_a_reason_never_raises(ident: int, dat
     elif ours and cmd == cs.Cmd.GET_ENCODER_ESTIMATES:  # accepted: finite estimates, now the feedback
         position, _ = transport.feedback()
         assert math.isfinite(position[node])
+
+
+# ----- examples/printer9-can.toml: the G-code printer over CAN -------------------------------------------------
+
+
+def test_printer9_can_is_printer9_with_its_winches_on_can() -> None:
+    over_can, relay = (load_settings(EXAMPLES / name).model_dump(mode="json")
+                       for name in ("printer9-can.toml", "printer9.toml"))
+    assert over_can["transports"]["winches"]["kind"] == "odrive_can"
+    for data in (over_can, relay):
+        del data["machine"], data["transports"]["winches"]
+    assert over_can == relay  # the same axes, extruder, anchors and G-code planner
+    # the wire budget at its 250 Hz: 9 nodes at 1 Mbit/s beside the default feedback carry 713 Hz
+    machine = Machine(load_settings(EXAMPLES / "printer9-can.toml"))
+    budgets = [slot.transport.wire_budget() for slot in machine.slots if slot.transport.kind == "odrive_can"]
+    assert [math.floor(b.max_rate_hz) for b in budgets if b] == [713]
+    assert machine.rate_hz == 250
+    machine.check_wire_budget()
+
+
+@pytest.mark.slow
+def test_tetherd_sim_prints_a_gcode_program_on_printer9_can_to_the_end(tetherd: StartDaemon, tmp_path: Path) -> None:
+    program = tmp_path / "square.gcode"
+    program.write_text(SQUARE)
+    daemon = tetherd(config_text=allowing_programs((EXAMPLES / "printer9-can.toml").read_text(), tmp_path))
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            st = await client.call("status")
+            winches = next(t for t in st["transports"] if t["name"] == "winches")
+            assert (winches["kind"], winches["state"], int(winches["max_rate_hz"])) == ("odrive_can", "active", 713)
+            assert "9 Set_Input_Pos a tick" in winches["wire_budget"] and st["loop"]["rate_hz"] == 250
+            job = await client.call("load", {"path": str(program)})
+            assert job["summary"]["moves"] == 8
+            await client.call("start")
+            progress = 0.0
+            while (st := await client.call("status"))["state"] != "idle":
+                assert st["state"] == "running", st["reason"]
+                progress = max(progress, st["job"]["progress"])
+                await asyncio.sleep(0.05)
+            assert st["reason"] is None and st["job"] is None and progress > 0.9  # it ran to its end
+            # the encoder estimates that came back over CAN show every winch where the program left it
+            await until(lambda: client.call("status"), lambda s: all(
+                abs(a["feedback"] - a["setpoint"]) < 0.05 for a in s["axes"] if a["name"].startswith("cable")),
+                timeout=5.0, what="every winch's encoder estimate at its setpoint")
+
+    run(body(), timeout=60.0)
+    assert daemon.wait_for_log("job square.gcode ended")
