@@ -92,8 +92,8 @@ class Service:
     @property
     def snapshot(self) -> Snapshot:
         latest = self.core.latest
-        if latest is None:
-            raise CoreGone("the real-time core has not started")
+        if latest is None:  # starting, or between a crash and the restart
+            raise RpcError(ErrorCode.FAULT, "the real-time core is not running")
         return latest
 
     def _on_snapshot(self, snap: Snapshot) -> None:

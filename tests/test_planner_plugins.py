@@ -10,8 +10,10 @@ from typing import Any
 import pytest
 from pydantic import BaseModel
 
+from tests.core_util import InProcessCore
 from tests.machine_util import two_axis_settings
 from tether.daemon import machine as machine_module
+from tether.daemon import service as service_module
 from tether.daemon.server import bind_unix_socket
 from tether.daemon.service import Service
 from tether.planners.base import JobError, PlannerMethod
@@ -49,10 +51,12 @@ class NudgePlanner(SweepPlanner):
 
 def test_planner_methods_and_topics_are_served(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(machine_module, "planner_class", lambda name: NudgePlanner)
+    monkeypatch.setattr(service_module, "planner_class", lambda name: NudgePlanner)
     path = tempfile.mkdtemp(prefix="tp", dir="/tmp") + "/t.sock"
 
     async def scenario() -> None:
-        service = Service(two_axis_settings(), "<test>")
+        # The core on the test's event loop, so that it sees the planner this test defines.
+        service = Service(two_axis_settings(), "<test>", launch_core=InProcessCore())
         sock: socket.socket = bind_unix_socket(path)
         running = asyncio.get_running_loop().create_task(service.run(sock, watch=False))
         client = await Client.connect(path)
