@@ -129,6 +129,9 @@ class GaitPlanner(Planner):
         self.schedules = {"creep": schedule("creep", options.creep, mounts),
                           "trot": schedule("trot", options.trot, mounts)}
         self._job: GaitJob | None = None
+        # Where the ground frame is in the world (x, y in mm, heading in rad), integrated from the body velocity,
+        # so a viewer can draw the robot crossing the floor. It carries over from job to job, as the robot does.
+        self.odometry = np.zeros(3)
         self._reset(axes.home.copy(), BodyPose("rest", 0.0, 0.0, 0.0), fresh=True)
 
     # ----- state -----------------------------------------------------------------------------------------------
@@ -278,6 +281,7 @@ class GaitPlanner(Planner):
         if not np.array_equal(target, self.ramp_to):
             self._plan_ramp(target)
         v = self.velocity.step(target, dt_s)
+        self._advance_odometry(v, dt_s)
         self.body.step(dt_s)
         self._gait(dt_s, v, target)
         self._reach(dt_s, holding=motion is Motion.HOLD)
@@ -291,6 +295,13 @@ class GaitPlanner(Planner):
         velocity[self.columns] = (angles - previous) / dt_s
         return StepResult(position=self.output.copy(), velocity=velocity,
                           finished=self._finished(motion, target))
+
+    def _advance_odometry(self, v: FloatArray, dt_s: float) -> None:
+        # The ground frame moves with the body velocity (feet on the ground move with -v - w x p in it); midpoint
+        # heading, so a turn's arc is followed to second order.
+        heading = self.odometry[2] + 0.5 * v[2] * dt_s
+        cos, sin = math.cos(heading), math.sin(heading)
+        self.odometry += dt_s * np.array([cos * v[0] - sin * v[1], sin * v[0] + cos * v[1], v[2]])
 
     def _script_or_live(self, dt_s: float, motion: Motion) -> FloatArray:
         """This tick's velocity command, advancing the script clock."""
@@ -774,7 +785,9 @@ class GaitPlanner(Planner):
 
     def _feet_sample(self) -> dict[str, Any]:
         return {"legs": self.legs, "ground_mm": self.feet.tolist(), "body_mm": self._to_body(self.feet).tolist(),
-                "swinging": self.swinging.tolist(), "sway_mm": self.sway.value.tolist()}
+                "swinging": self.swinging.tolist(), "sway_mm": self.sway.value.tolist(),
+                "body_pose": dict(zip(("height_mm", "roll_rad", "pitch_rad"), self.body.value.tolist(), strict=True)),
+                "odometry": dict(zip(("x_mm", "y_mm", "yaw_rad"), self.odometry.tolist(), strict=True))}
 
 
 def _tiled(chains: Chains, batches: int) -> Chains:
