@@ -27,7 +27,7 @@ import aiohttp
 from tether.daemon.settings import load_settings
 from tether.protocol.client import Client
 from tether.web.scene import scene_for
-from tether.web.upstream import FULL_EVERY
+from tether.web.upstream import FULL_EVERY, frame_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,9 +96,9 @@ def frame_cost(rounds: int = 500) -> tuple[float, float, float]:
             json.dumps(build(), separators=(",", ":"))
         return (time.perf_counter() - start) / rounds * 1e6
 
-    full = timed(lambda: {"type": "frame", "status": status, "primitives": scene.primitives()})
-    light = timed(lambda: {"type": "frame", "status": status,
-                           "primitives": [p for p in scene.primitives() if p["id"] not in scene.slow]})
+    link = {"up": True, "reason": None}
+    full = timed(lambda: frame_of(scene, FULL_EVERY, link, status))
+    light = timed(lambda: frame_of(scene, 1, link, status))
     return full, light, timed(lambda: status)
 
 

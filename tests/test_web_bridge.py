@@ -72,10 +72,10 @@ def test_a_read_only_page_queries_but_cannot_control(tetherd: StartDaemon) -> No
             assert scene["kind"] == "printer" and scene["machine"] == "printer9"
             frame = await receive(ws, "frame", where=lambda m: m["link"]["up"] and m["full"])
             assert frame["status"]["state"] == "idle"
-            assert {p["id"] for p in frame["primitives"]} == {"anchors", "cables", "effector", "path"}
+            assert {p["id"] for p in frame["primitives"]} == {"anchors", "bed", "cables", "nozzle", "path"}
             # The frames between full ones leave out the slow primitives (the path so far) and keep the rest.
             frame = await receive(ws, "frame", where=lambda m: not m["full"])
-            assert {p["id"] for p in frame["primitives"]} == {"cables", "effector"}
+            assert {p["id"] for p in frame["primitives"]} == {"cables", "nozzle"}
             assert (await call(ws, 1, "status"))["result"]["machine"] == "printer9"
             refused = await call(ws, 2, "estop")
             assert refused["error"]["code"] == -32005 and "read-only" in refused["error"]["message"]
@@ -84,6 +84,8 @@ def test_a_read_only_page_queries_but_cannot_control(tetherd: StartDaemon) -> No
             assert (await call(ws, 4, "subscribe", topics=["status"]))["error"]["code"] == -32005
             unknown = await call(ws, 5, "launch")
             assert unknown["error"]["code"] == -32601 and "estop" in unknown["error"]["message"]
+            listing = await call(ws, 6, "programs")  # the file list is for a page that may load
+            assert listing["error"]["code"] == -32005 and "read-only" in listing["error"]["message"]
             await ws.send_json({"type": "hello", "token": "wrong" * 5})
             assert (await receive(ws, "access"))["reason"] == "wrong control token"
         assert await_status(daemon)["state"] == "idle"  # the refused e-stop changed nothing
@@ -136,10 +138,37 @@ def test_control_needs_the_token_and_drives_the_machine(tetherd: StartDaemon, tm
             frame = await receive(ws, "frame", where=lambda m: m["status"]["job"]
                                   and m["status"]["job"]["progress"] > 0.2)
             drawn = {p["id"]: p for p in frame["primitives"]}
-            assert drawn["effector"]["centers_mm"] != [[0.0, 0.0, 1000.0]]
+            assert drawn["nozzle"]["tips_mm"] != [[0.0, 0.0, 1000.0]]
             assert len(set(drawn["cables"]["colors"])) > 1
             assert (await call(ws, 3, "estop", reason="from the bridge test"))["result"]["state"] == "estop"
         assert await_status(daemon)["reason"] == "from the bridge test"
+
+    run(scenario())
+
+
+def test_a_control_page_picks_a_program_from_the_allowed_folders_and_sees_what_it_may_do(
+        tetherd: StartDaemon, tmp_path: Any) -> None:
+    jobs = tmp_path / "jobs"
+    jobs.mkdir()
+    (jobs / "square.gcode").write_text("G28\nG1 X10 Y10 Z5 F3000\nG1 X40 E2\n", encoding="utf-8")
+    (jobs / "readme.txt").write_text("not a program\n", encoding="utf-8")
+    daemon = tetherd(config_text=allowing_programs(PRINTER9.read_text(encoding="utf-8"), jobs))
+
+    async def scenario() -> None:
+        async with socket_to(daemon.socket_path) as ws:
+            await ws.send_json({"type": "hello", "token": TOKEN})
+            assert (await receive(ws, "access"))["level"] == "control"
+            scene = await receive(ws, "scene")
+            assert [f["id"] for f in scene["forms"]] == ["trim"] and scene["speed_factor"] is True
+            frame = await receive(ws, "frame", where=lambda m: m["link"]["up"])
+            assert "start" in frame["disabled"] and "load" not in frame["disabled"]  # idle: nothing to start
+            listing = (await call(ws, 1, "programs"))["result"]
+            assert [f["name"] for f in listing["files"]] == ["square.gcode"]
+            assert listing["folders"] == [str(jobs.resolve())]
+            assert "error" not in await call(ws, 2, "load", path=listing["files"][0]["path"])
+            frame = await receive(ws, "frame", where=lambda m: m["status"]["state"] == "ready")
+            assert "start" not in frame["disabled"] and "pause" in frame["disabled"]
+            assert frame["readout"]["tensions"].endswith("limits 20-2500 N")
 
     run(scenario())
 

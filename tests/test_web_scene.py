@@ -11,7 +11,9 @@ from hypothesis import strategies as st
 
 from tests.e2e_util import REPO
 from tests.ik_oracle import foot_of
+from tests.test_gait import AXES, Robot
 from tether.daemon.settings import load_settings
+from tether.planners.gait import commands as c
 from tether.planners.gait.config import GaitOptions
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.gcode.tension import TensionCheck
@@ -23,8 +25,8 @@ from tether.web.scene import (
     SpiderScene,
     Trail,
     rotor_centers,
+    scale_color,
     scene_for,
-    tension_color,
 )
 
 
@@ -72,8 +74,41 @@ def test_the_spider_is_drawn_from_its_joint_setpoints() -> None:
     mount = SPIDER.legs["leg1"]
     reach = sum(j.bone_mm[0] for j in SPIDER.joints_of("leg1"))
     heading = mount.mount_yaw_rad + 0.3
-    expected = [mount.mount_mm[0] + reach * math.cos(heading), mount.mount_mm[1] + reach * math.sin(heading), 0.0]
+    # Until the gait places it, the body stands over the world's origin at its standing height.
+    expected = [mount.mount_mm[0] + reach * math.cos(heading), mount.mount_mm[1] + reach * math.sin(heading),
+                SPIDER.poses["stand"].height_mm]
     np.testing.assert_allclose(leg1, expected, atol=0.1)
+
+
+def test_the_spider_is_drawn_in_the_world_where_the_gait_puts_its_feet() -> None:
+    # The oracle: the gait's own feet (ground frame) placed in the world by its odometry; the drawing gets there
+    # another way, from the joint setpoints through forward kinematics and the body's pose.
+    robot = Robot()
+    robot.stand()
+    scene = SpiderScene(SPIDER)
+    scene.update("feet", robot.planner._feet_sample())
+    start = scene.view()["focus_mm"]
+    robot.call(robot.planner._walk, c.WalkParams(direction="forward", speed_mm_s=20.0))
+    for seconds, command in ((10.0, None), (15.0, c.MoveParams(vx_mm_s=5.0, yaw_rad_s=0.05))):
+        if command is not None:
+            robot.call(robot.planner._move, command)
+        for _ in range(int(seconds / 0.5)):
+            robot.run(0.5)
+            scene.update("feet", robot.planner._feet_sample())
+    sample = robot.planner._feet_sample()
+    scene.update("setpoints", {"axes": AXES.names, "position": robot.planner.output.tolist()})
+    odometry = sample["odometry"]
+    yaw = odometry["yaw_rad"]
+    assert yaw > 0.1 and odometry["x_mm"] > 100.0  # it walked and turned
+    turn = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    world = np.array(sample["ground_mm"]) @ turn.T + [odometry["x_mm"], odometry["y_mm"], 0.0]
+    drawn = by_id(scene)
+    np.testing.assert_allclose(drawn["feet"]["centers_mm"], world, atol=1.0)
+    # The camera follows the body, and the floor shows the way it came: from the start to where it is now.
+    assert math.dist(scene.view()["focus_mm"][:2], start[:2]) > 100.0
+    (track,) = drawn["track"]["strokes_mm"]
+    assert math.dist(track[0][:2], [0.0, 0.0]) < 1.0
+    assert math.dist(track[-1][:2], [odometry["x_mm"], odometry["y_mm"]]) < scene.track.step_mm
 
 
 def test_cables_run_from_the_anchors_to_the_effector_coloured_by_tension() -> None:
@@ -88,7 +123,7 @@ def test_cables_run_from_the_anchors_to_the_effector_coloured_by_tension() -> No
         assert anchor == pytest.approx(PRINTER.anchors_mm[cable], abs=0.05)  # sent to 0.1 mm
         assert end == pytest.approx(point.tolist(), abs=0.05)
     lo, hi = PRINTER.tension_min_n, PRINTER.tension_max_n
-    assert cables["colors"] == [tension_color(t, lo, hi) for t in tensions]
+    assert cables["colors"] == [scale_color(t, lo, hi) for t in tensions]
     assert len(set(cables["colors"])) > 1
 
 
@@ -102,6 +137,38 @@ def test_the_printed_path_is_drawn_only_where_filament_went_out() -> None:
     # Two beads: from where the effector was when the filament started to the last extruding sample.
     assert [[p[0] for p in s] for s in strokes] == [[20.0 + 10 * k for k in range(6)],
                                                     [100.0 + 10 * k for k in range(5)]]
+
+
+def test_the_nozzle_and_a_close_up_of_the_part_show_where_the_print_is() -> None:
+    scene = PrinterScene(PRINTER)
+    assert scene.view()["inset"] is None  # nothing printed yet: no close-up
+    e = 0.0
+    for k in range(40):  # a ring of 50 mm radius on the bed, filament going out
+        e += 0.1
+        angle = 2 * math.pi * k / 39
+        scene.update("print", {"effector_mm": [50 * math.cos(angle), 50 * math.sin(angle), 300.2], "e_mm": e})
+    drawn = by_id(scene)
+    assert drawn["nozzle"]["tips_mm"][0] == pytest.approx([50.0, 0.0, 300.2])  # the nozzle's tip where it is
+    inset = scene.view()["inset"]
+    for stroke in drawn["path"]["strokes_mm"]:
+        for point in stroke:
+            assert math.dist(point, inset["center_mm"]) <= inset["radius_mm"] + 1e-6
+    assert inset["radius_mm"] == pytest.approx(math.hypot(100.0, 100.0) / 2, abs=1.0)  # the ring's box, not more
+    (x0, y0, z0), (x1, y1, _) = PRINTER.build_volume.min_mm, PRINTER.build_volume.max_mm
+    assert drawn["bed"]["strokes_mm"] == [[[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0], [x0, y0, z0]]]
+
+
+def test_a_cable_at_its_tension_limit_is_drawn_red_and_named() -> None:
+    scene = PrinterScene(PRINTER)
+    tensions = [20.0, 20.0, 20.0, 20.0, 20.0, 20.0, 1200.0, 900.0, 1500.0]
+    # The limits come with the sample: a `set` of tension_max_n applies without the scene being rebuilt.
+    scene.update("print", {"effector_mm": [0.0, 0.0, 1000.0], "e_mm": 0.0, "tensions_n": tensions,
+                           "tension_min_n": 20.0, "tension_max_n": 1500.0, "tension_feasible": False})
+    colors = by_id(scene)["cables"]["colors"]
+    assert colors[8] == "#ff2020" and colors[:6] == ["#4080ff"] * 6 and "#ff2020" not in colors[6:8]
+    readout = scene.view()["readout"]["tensions"]
+    assert "at the upper limit: cable9" in readout and "no set within the limits" in readout
+    assert scene.view()["legend"]["high"] == "1500 N"
 
 
 @settings(max_examples=100, deadline=None)
@@ -122,10 +189,23 @@ def test_a_trail_stays_bounded_and_keeps_its_ends(moves: list[tuple[float, float
 
 
 def test_tension_colours_run_from_blue_at_the_least_to_red_at_the_most() -> None:
-    assert tension_color(20.0, 20.0, 2000.0) == "#0000ff"
-    assert tension_color(2000.0, 20.0, 2000.0) == "#ff0000"
-    assert tension_color(1010.0, 20.0, 2000.0) == "#00ff00"
-    assert tension_color(-5.0, 20.0, 2000.0) == "#0000ff" and tension_color(1e6, 20.0, 2000.0) == "#ff0000"
+    assert scale_color(20.0, 20.0, 2000.0) == "#4080ff"
+    assert scale_color(2000.0, 20.0, 2000.0) == "#ff2020"
+    assert scale_color(1010.0, 20.0, 2000.0) == "#40d060"
+    assert scale_color(-5.0, 20.0, 2000.0) == "#4080ff" and scale_color(1e6, 20.0, 2000.0) == "#ff2020"
+    # Every colour of the scale stands out from the page's background as well as text must (WCAG's 4.5:1).
+    for share in np.linspace(0.0, 1.0, 51):
+        assert contrast(scale_color(float(share), 0.0, 1.0), "#15171c") >= 4.5
+
+
+def contrast(a: str, b: str) -> float:
+    """WCAG 2's contrast ratio of two sRGB colours."""
+    def luminance(color: str) -> float:
+        c = np.array(list(bytes.fromhex(color[1:]))) / 255.0
+        linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+        return float(linear @ [0.2126, 0.7152, 0.0722])
+    high, low = sorted((luminance(a), luminance(b)), reverse=True)
+    return (high + 0.05) / (low + 0.05)
 
 
 @settings(max_examples=100, deadline=None)

@@ -1,7 +1,8 @@
 """The HTTP side of tether-web: one page, its scripts, three.js from the npm install, and the WebSocket bridge.
 
 Every browser gets read access; it gets control only by presenting the operator's token over its WebSocket, and
-only when tether-web was started with one. Read access calls only the methods whose spec says ``read``. The
+only when tether-web was started with one. Read access calls only the methods whose spec says ``read``. One
+method tether-web answers itself, for a control page: ``programs``, the files it may load. The
 Host and Origin headers must name this server, so a page from elsewhere open in the same browser cannot reach
 the bridge (DNS rebinding or a cross-site WebSocket). A malformed message gets an error reply and the socket
 stays open.
@@ -92,6 +93,8 @@ def parse_message(text: str) -> Request | dict[str, Any]:
 
 
 UNKNOWN_METHOD, FORBIDDEN = -32601, -32005
+#: The method tether-web answers itself: the program files in tetherd's program folders.
+PROGRAMS = "programs"
 
 
 def refusal(access: dict[str, str], level: str, method: str) -> tuple[int, str] | None:
@@ -179,6 +182,9 @@ class Viewer:
             error = {"code": -32003, "message": f"tetherd is not connected: {self.upstream.link['reason']}"}
             await self.send_json({"type": "reply", "id": message.id, "error": error})
             return
+        if message.method == PROGRAMS:
+            await self._programs(message.id)
+            return
         refused = refusal(self.upstream.access, self.level, message.method)
         if refused is not None:
             code, why = refused
@@ -191,6 +197,15 @@ class Viewer:
             await self.send_json({"type": "reply", "id": message.id, "error": error})
             return
         await self.send_json({"type": "reply", "id": message.id, "result": result})
+
+    async def _programs(self, request_id: int | str) -> None:
+        """tether-web's own method: the files the page may load (only a page that may load asks)."""
+        if self.level != "control":
+            error = {"code": FORBIDDEN, "message": f"{PROGRAMS} lists the files to load, which needs control; this "
+                                                   "page is read-only"}
+            await self.send_json({"type": "reply", "id": request_id, "error": error})
+            return
+        await self.send_json({"type": "reply", "id": request_id, "result": await self.upstream.programs()})
 
     async def _hello(self, token: str) -> None:
         expected = self.config.token

@@ -13,10 +13,13 @@ import contextlib
 import json
 import logging
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from tether.protocol.client import Client, ConnectError, ConnectionLost, ProtocolError, Subscription
 from tether.protocol.errors import RpcError
+from tether.web.controls import SPEED_FACTOR, disabled, forms, program_suffixes
+from tether.web.programs import folders_of, list_programs
 from tether.web.scene import Scene, scene_for
 
 log = logging.getLogger(__name__)
@@ -41,6 +44,8 @@ class Upstream:
         self.client: Client | None = None
         self.link: dict[str, Any] = {"up": False, "reason": "connecting to tetherd"}
         self.access: dict[str, str] = {}  # method -> "read" or "control", from tetherd's schema
+        self.methods: dict[str, dict[str, Any]] = {}  # tetherd's schema of each method
+        self.program_folders: list[Path] = []
         self.scene: Scene = Scene()
         self.status: dict[str, Any] | None = None
         self.frame_no = 0
@@ -71,6 +76,10 @@ class Upstream:
         except (ConnectionLost, ProtocolError, TimeoutError) as exc:
             raise RpcError(-32003, str(exc)) from None
 
+    async def programs(self) -> dict[str, Any]:
+        """The program files in tetherd's program folders that this machine's planner reads."""
+        return await asyncio.to_thread(list_programs, self.program_folders, program_suffixes(self.scene.kind))
+
     # ----- the link --------------------------------------------------------------------------------------------
 
     async def run(self) -> None:
@@ -100,7 +109,8 @@ class Upstream:
     async def _follow(self) -> None:
         self.client = client = await Client.connect(self.socket_path)
         schema = await client.call("schema")
-        self.access = {name: spec["access"] for name, spec in schema["methods"].items()}
+        self.methods = schema["methods"]
+        self.access = {name: spec["access"] for name, spec in self.methods.items()}
         while True:  # once per settings load: a reload may change the machine, so the scene and its topics
             await self._load_scene(client)
             topics = ["status", *self.scene.topics]
@@ -131,15 +141,18 @@ class Upstream:
         status = await client.call("status")
         self._loaded_at = status["settings"]["loaded_at"]
         self.status = status
+        self.program_folders = folders_of(reply)
         try:
             self.scene = scene_for(reply["settings"])
         except ValueError as exc:  # pydantic's ValidationError: settings of a planner this tether-web reads otherwise
             log.warning("cannot draw %s: %s", reply["settings"].get("planner", {}).get("kind"), exc)
             self.scene = Scene()
+        kind = self.scene.kind
         lo, hi = self.scene.extent_mm()
-        self.scene_message = _encode({"type": "scene", "kind": self.scene.kind, "machine": status["machine"],
-                                      "extent_mm": [lo, hi], "access": self.access,
-                                      "cables": list(getattr(self.scene, "cables", ()))})
+        self.scene_message = _encode({"type": "scene", "kind": kind, "machine": status["machine"],
+                                      "extent_mm": [lo, hi], "floor_mm": self.scene.floor_mm(),
+                                      "access": self.access, "speed_factor": kind in SPEED_FACTOR,
+                                      "forms": forms(kind, self.methods, self.scene.choices())})
         self._dirty = True
         self._wake_all()
 
@@ -157,11 +170,7 @@ class Upstream:
                 self._dirty = False
                 number = self.frame_no + 1
                 try:
-                    primitives = self.scene.primitives()
-                    if number % FULL_EVERY:
-                        primitives = [p for p in primitives if p["id"] not in self.scene.slow]
-                    frame = _encode({"type": "frame", "frame": number, "link": self.link, "status": self.status,
-                                     "primitives": primitives, "full": not number % FULL_EVERY})
+                    frame = _encode(frame_of(self.scene, number, self.link, self.status))
                 except (ValueError, TypeError, KeyError, IndexError):
                     log.exception("cannot build a frame of the %s scene", self.scene.kind)
                 else:
@@ -169,6 +178,17 @@ class Upstream:
                     self.frame = frame
                     self._wake_all()
             await asyncio.sleep(self.frame_period_s)
+
+
+def frame_of(scene: Scene, number: int, link: dict[str, Any], status: dict[str, Any] | None) -> dict[str, Any]:
+    """Frame ``number``: the scene's primitives (the slow ones in every ``FULL_EVERY``-th only), what the camera and
+    the panel need with them, the status, and the controls the status does not allow."""
+    full = not number % FULL_EVERY
+    primitives = scene.primitives()
+    if not full:
+        primitives = [p for p in primitives if p["id"] not in scene.slow]
+    return {"type": "frame", "frame": number, "link": link, "status": status, "primitives": primitives, "full": full,
+            "disabled": disabled(scene.kind, status) if status is not None else {}, **scene.view()}
 
 
 def _encode(message: dict[str, Any]) -> bytes:
