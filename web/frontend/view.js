@@ -122,6 +122,7 @@ export class View {
     this.grid = new THREE.GridHelper(floor * MM, Math.max(1, Math.round(floor / cell)), 0x444c58, 0x2a2f38);
     this.grid.rotation.x = Math.PI / 2;
     this.grid.position.set((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]);
+    this.grid.userData = { size: floor * MM, cell: cell * MM };
     this.scene.add(this.grid);
     const centre = new THREE.Vector3((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2);
     this.controls.target.copy(centre);
@@ -147,7 +148,12 @@ export class View {
   follow(focus) {
     // Keep a walking robot in sight: once it is farther than followRadius from the orbit's centre, camera and
     // centre move with it (the grid stays, so the robot is seen crossing it).
-    const target = this.controls.target, f = metres(focus);
+    const target = this.controls.target, f = metres(focus), g = this.grid;
+    if (Math.max(Math.abs(f.x - g.position.x), Math.abs(f.y - g.position.y)) > g.userData.size / 4) {
+      // Far out on the floor: the grid moves under the robot by whole cells, so its lines stay where they were.
+      g.position.x = Math.round(f.x / g.userData.cell) * g.userData.cell;
+      g.position.y = Math.round(f.y / g.userData.cell) * g.userData.cell;
+    }
     const dx = f.x - target.x, dy = f.y - target.y, far = Math.hypot(dx, dy);
     if (far <= this.followRadius) return;
     const shift = new THREE.Vector3(dx, dy, 0).multiplyScalar((far - this.followRadius) / far);
