@@ -5,14 +5,15 @@ a set range (700 cm) is cast every ``beam_step_deg`` of head angle. The beams li
 the scan is the same at any loop rate and any speed: each tick casts, as one vectorized fan, every beam the head
 swept during that tick (one at the thesis's rate, several when the head sweeps more than a step per tick). Each
 beam gives the thesis's collision parameters: the point, the distance, the object's name and the time; a beam
-that hits nothing reports the range (the range-max marker) and object -1.
+that hits nothing is a miss (``hit`` false, object -1, its end point and length as the beam's).
 
 A scan session is a job: ``load`` a session file (``revolutions = 3``), ``start`` spins the head up, scans and
 slows it to rest at the end angle. Pause and stop slow the head to rest within its acceleration limit; reverse
 turns it back toward the session's start angle (still scanning). Range and speed change live (``lidar.set``)
 from the next tick; the head ramps to a new speed within its acceleration limit. The head angle is the setpoint of
 the ``head_axis`` (a continuous axis), for a real rotating head. Topics: ``scan`` (the latest revolution, like a
-LaserScan); the ``lidar.scan`` method returns the beams of the session for plotting.
+LaserScan: a miss has no range, null in JSON, never range_max); the ``lidar.scan`` method returns the beams of
+the session for plotting.
 """
 
 from __future__ import annotations

@@ -69,7 +69,9 @@ class BeamLog:
         self.angle[slots], self.range[slots], self.hit[slots] = angles, hits.distance, hits.hit
         self.point[slots], self.object[slots], self.t[slots] = hits.point, hits.shape, t
         bins = k % self.bins
-        self.bin_range[bins], self.bin_object[bins] = hits.distance, hits.shape
+        # A miss reads +inf, out of [range_min, range_max] as sensor_msgs/LaserScan has it, so that no range
+        # alone can be taken for a return at range_max.
+        self.bin_range[bins], self.bin_object[bins] = np.where(hits.hit, hits.distance, np.inf), hits.shape
         self.count += n
         self.newest_k = int(k[-1])
 
@@ -89,9 +91,12 @@ class BeamLog:
                 "object": self.object[i].tolist(), "t_s": _list(self.t[i], fine)}
 
     def revolution(self) -> dict[str, Any]:
-        """The newest beam per bin (null where none was cast yet this session), as a LaserScan holds them."""
-        ranges = [None if math.isnan(r) else r for r in self.bin_range.tolist()]
-        return {"ranges": ranges, "objects": self.bin_object.tolist(), "beams": self.count,
+        """The newest beam per bin, as a LaserScan holds them, in JSON (which has no Infinity): a range is null
+        where there was no return; its object tells a miss (-1) from a bin not cast yet this session (null)."""
+        cast = ~np.isnan(self.bin_range)
+        ranges = [r if math.isfinite(r) else None for r in self.bin_range.tolist()]
+        objects = [o if c else None for o, c in zip(self.bin_object.tolist(), cast.tolist(), strict=True)]
+        return {"ranges": ranges, "objects": objects, "beams": self.count,
                 "revolution": self.newest_k // self.bins if self.count else 0}
 
 

@@ -122,7 +122,8 @@ def test_the_longest_beam_log_fits_one_reply_frame() -> None:
 
 def test_scan_topic_is_a_laser_scan_of_the_latest_turn() -> None:
     planner = _planner()
-    assert planner.topics()["scan"]()["ranges"] == [None] * 120  # nothing cast yet
+    nothing = planner.topics()["scan"]()
+    assert nothing["ranges"] == nothing["objects"] == [None] * 120  # nothing cast yet
     _scan(planner, 100.0)
     sample = planner.topics()["scan"]()
     assert sample["angle_increment"] == pytest.approx(math.radians(3.0))
@@ -130,7 +131,7 @@ def test_scan_topic_is_a_laser_scan_of_the_latest_turn() -> None:
     assert sample["scan_time"] == pytest.approx(360.0 / 75.0) and sample["range_max"] == 7000.0
     assert len(sample["ranges"]) == len(sample["objects"]) == 120
     assert sample["ranges"][0] == pytest.approx(6000.0) and sample["objects"][0] == 0
-    assert sample["ranges"][60] == 7000.0 and sample["objects"][60] == -1  # facing away: the range marker
+    assert sample["ranges"][60] is None and sample["objects"][60] == -1  # facing away: a miss, no range
     assert sample["object_names"] == ["wall"] and sample["revolution"] == 1
 
 
@@ -264,3 +265,15 @@ def test_settings_naming_a_missing_or_wrong_head_axis_are_refused_whole() -> Non
                             "max_speed_rad_s": 6.0, "max_accel_rad_s2": 30.0}
     with pytest.raises(SettingsError, match=r"planner\.options: lidar: head_axis 'head' must be a continuous"):
         parse_settings(data)
+
+
+def test_a_miss_is_out_of_range_in_the_scan_topic_and_a_return_at_range_max_is_a_return() -> None:
+    """sensor_msgs/LaserScan: a miss is out of [range_min, range_max] (+inf); the topic is JSON, so it is null
+    there. A wall exactly at range_max is a return of range_max; the bins beside it, which miss, are not."""
+    planner = _planner(range_mm=6000.0)  # the wall is 6000 mm out, straight ahead: at exactly the range
+    _scan(planner, 100.0)
+    sample = planner.topics()["scan"]()
+    assert sample["ranges"][0] == sample["range_max"] == 6000.0 and sample["objects"][0] == 0
+    misses = [i for i, o in enumerate(sample["objects"]) if o == -1]
+    assert len(misses) == 119 and all(sample["ranges"][i] is None for i in misses)
+    assert json.loads(json.dumps(sample, allow_nan=False)) == sample  # valid JSON, no Infinity
