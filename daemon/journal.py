@@ -8,11 +8,17 @@ or corrupted file (a disk that lied about fsync, a copy cut short) is detected a
 The service writes a record at a bounded rate while a job is loaded and at once on every state change; it removes
 the file when the job ends (finished or stopped). At start-up, a record left behind is the interrupted job. A
 program sent inline is kept in a file beside the record (``journal.program``), so an inline job resumes too.
+
+A journal has one owner: the tetherd that holds an exclusive lock (flock) on the lock file beside it
+(``journal.lock``, which names the owner's pid) for as long as it runs. A second tetherd pointed at the same journal
+(the same machine name and state folder) does not touch it: it runs without a journal, saying which pid holds it.
+The kernel drops the lock when its owner exits, however it exits, so a crash leaves the journal to the next start.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import logging
@@ -75,9 +81,51 @@ class Journal:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.writes = 0
+        self._lock: int | None = None  # the lock file, open and locked while this process owns the journal
+        #: Why this process keeps no journal (another process owns it), or None.
+        self.disowned: str | None = None
+
+    @property
+    def lock_path(self) -> Path:
+        return self.path.with_name(self.path.name + ".lock")
+
+    def own(self) -> str | None:
+        """Take the journal for this process (call once, before reading it); returns None when it is ours. If
+        another process holds it, or the lock cannot be taken, returns why and leaves the journal alone from then
+        on: read finds nothing, and writes, clears and set-asides do nothing."""
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            return self._disown(f"cannot lock the job journal {self.lock_path}: {exc.strerror}")
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+            os.close(fd)
+            who = f"tetherd pid {holder}" if holder.isdigit() else "another process"
+            return self._disown(f"the job journal {self.path} is held by {who}: this tetherd keeps no journal, so a "
+                                "crash would lose its job's progress (give it its own [journal].path)")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock = fd
+        return None
+
+    def _disown(self, why: str) -> str:
+        self.disowned = why
+        log.error("%s", why)
+        return why
+
+    def release(self) -> None:
+        """Give the journal up (at shutdown); the lock file stays, as a lock file must."""
+        if self._lock is not None:
+            os.close(self._lock)
+            self._lock = None
 
     def read(self) -> dict[str, Any] | None:
         """The last record, None when there is none. Raises JournalError for a file that cannot be trusted."""
+        if self.disowned:
+            return None
         try:
             data = self.path.read_bytes()
         except FileNotFoundError:
@@ -97,15 +145,20 @@ class Journal:
 
     def write(self, record: dict[str, Any]) -> None:
         """Replace the record atomically (blocking: call it from a worker thread)."""
+        if self.disowned:
+            return
         self._replace(self.path, encode(record))
         self.writes += 1
 
     def keep_program(self, text: str) -> Path:
         """Store an inline program beside the record, atomically (blocking), before a record names it."""
-        self._replace(self.program_path, text.encode("utf-8"))
+        if not self.disowned:
+            self._replace(self.program_path, text.encode("utf-8"))
         return self.program_path
 
     def clear(self) -> None:
+        if self.disowned:
+            return
         for path in (self.path, self.program_path):
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()

@@ -98,6 +98,7 @@ class Service:
 
     async def run(self, sock: socket.socket, watch: bool = True) -> None:
         await self.machine.open(keep_going=True)  # a device that is not ready: up in fault, `clear` retries
+        self.interrupted_error = self.journal.own()  # None, or why another tetherd's journal is left alone
         await self._load_interrupted()
         await self.server.start(sock)
         loop = asyncio.get_running_loop()
@@ -139,6 +140,7 @@ class Service:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         await self.machine.close()
+        self.journal.release()
         self.notifier.close()
 
     # ----- the job journal -------------------------------------------------------------------------------------
