@@ -9,13 +9,21 @@ Pause and stop both hold: the drone slows to rest in place and hovers (the rotor
 ends the job with the drone hovering; it does not land, because landing takes the drone somewhere (down) and a
 stop must come to rest the shortest controlled way, as on every machine; ``tetherctl drone land`` brings it down.
 Reverse is not a drone motion: the drone holds and the machine pauses.
+
+The x, y and z ranges (and a bounded yaw's) are the flight's fence. A flight is checked over its whole path
+(planners/flightcheck.py) from where the drone is, when it is loaded and at every ``drone.set`` and ``drone.land``,
+and refused, naming the stage, the axis and by how much, when it would leave them. A hold that stops the drone
+off that path (anywhere but at rest) means the rest of the flight is checked again from where it came to rest,
+in the ticks' slack, before it goes on; a flight that would leave then waits, hovering, for a ``drone.set``, a
+``drone.land`` or a stop.
 """
 
 from __future__ import annotations
 
-import asyncio
+import logging
 import math
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
@@ -38,15 +46,17 @@ from tether.planners.flight import (
     FlightParams,
     FlightState,
     Stage,
-    estimate_s,
+    ended,
     fly,
     landing,
-    landing_s,
     rotor_speeds,
     take_off,
 )
+from tether.planners.flightcheck import ROUNDING, Bounds, Excursion, PathCheck, check, walk
 from tether.planners.programs import read_data, validated
 from tether.protocol.messages import NoParams
+
+log = logging.getLogger(__name__)
 
 _D = FlightParams()
 #: Share of a rotor's acceleration limit the planner uses when it changes rotor speeds.
@@ -115,6 +125,7 @@ class FlightJob(Job):
     action: Literal["fly", "land"]
     fields: FlightFields
     duration_s: float
+    start: FlightState  # where the flight was checked from
 
     def summary(self) -> dict[str, Any]:
         return {"action": self.action, **self.fields.model_dump(mode="json")}
@@ -139,7 +150,14 @@ class DronePlanner(Planner):
             raise ValueError(f"drone: {exc}") from None
         self._state: FlightState | None = None
         self._out = axes.home.copy()
-        self._end_s = 0.0  # estimated flight time at the end of the flight
+        self._end_s = 0.0  # flight time at the end of the flight
+        self._bounds = Bounds(low=tuple(axes.min_pos[self._pose]), high=tuple(axes.max_pos[self._pose]))
+        # Whether the rest of the flight from the present state is known to stay inside the ranges; a hold that
+        # left the path clears it, and a check from where the hold came to rest (run in pump) sets it again.
+        self._checked = True
+        self._holding = False  # the last tick held (paused, stopping, reversing, or waiting for a check)
+        self._recheck: Generator[None, None, PathCheck] | None = None  # that check, under way
+        self._blocked: str | None = None  # why the flight cannot go on from where it is
 
     # ----- parameters --------------------------------------------------------------------------------------
 
@@ -185,6 +203,37 @@ class DronePlanner(Planner):
         self._check(fields)
         return fields
 
+    # ----- the path against the axes' ranges ---------------------------------------------------------------
+
+    def _checked_path(self, start: FlightState, fields: FlightFields, where: str) -> PathCheck:
+        """The rest of the flight from ``start``; raises JobError when it would leave the ranges."""
+        result = check(start, fields.params(), self._bounds)
+        if result.excursion is not None:
+            raise JobError(f"{where}: {self._describe(result.excursion)}",
+                           data={"stage": result.excursion.stage.name.lower(),
+                                 "axis": self.axes.names[self._pose[result.excursion.axis]],
+                                 "beyond": result.excursion.beyond})
+        return result
+
+    def _describe(self, e: Excursion) -> str:
+        i = self._pose[e.axis]
+        axis, unit = self.axes.names[i], self.axes.units[i]
+        stage = f"stage {int(e.stage)} {e.stage.name.lower()}"
+        side = "maximum" if e.value > e.bound else "minimum"
+        if e.by_hold:
+            return (f"a hold in {stage} could leave axis {axis}'s range: braking straight on while it turns, it "
+                    f"could reach {e.value:g} {unit}, {e.beyond:g} {unit} beyond the {side} {e.bound:g} {unit}")
+        return (f"the flight leaves axis {axis}'s range in {stage}: it reaches {e.value:g} {unit}, "
+                f"{e.beyond:g} {unit} beyond the {side} {e.bound:g} {unit}")
+
+    def _go_on(self, state: FlightState, fields: FlightFields, where: str) -> None:
+        """Fly on from ``state`` with ``fields`` (checked first: JobError, and nothing changes, if it would leave)."""
+        result = self._checked_path(state, fields, where)
+        self._state, self._fields = state, fields
+        self._end_s = state.t_s + result.duration_s
+        off_path = self._holding and not state.at_rest  # a hold brakes off that path: check again once at rest
+        self._checked, self._recheck, self._blocked = not off_path, None, None
+
     # ----- jobs --------------------------------------------------------------------------------------------
 
     def prepare(self, source: JobSource) -> FlightJob:
@@ -195,8 +244,12 @@ class DronePlanner(Planner):
             raise JobError(f"{source.name}: action must be \"fly\" or \"land\", not {action!r}",
                            data={"field": "action"})
         fields = self._merged(self._fields, data, source.name)
-        start = self._take_off(self.axes.home, action)
-        return FlightJob(str(name or source.name), action, fields, estimate_s(start, fields.params()))
+        if action == "land":  # a landing lands, whatever finish the flight before it had
+            fields = fields.model_copy(update={"finish": "land"})
+        # From where the planner left the drone: the machine is at rest while it loads, so begin finds it there.
+        start = self._take_off(self._out, action)
+        result = self._checked_path(start, fields, source.name)
+        return FlightJob(str(name or source.name), action, fields, result.duration_s, start)
 
     def _take_off(self, position: FloatArray, action: str) -> FlightState:
         x, y, z, yaw = (float(position[i]) for i in self._pose)
@@ -206,23 +259,30 @@ class DronePlanner(Planner):
 
     def begin(self, job: Job, position: FloatArray) -> None:
         assert isinstance(job, FlightJob)
-        self._job, self._fields = job, job.fields
-        self._state = self._take_off(position, job.action)
+        start = self._take_off(position, job.action)
+        duration_s = job.duration_s
+        if start != job.start:  # the axes moved since prepare looked (a transport reported where they really are)
+            duration_s = self._checked_path(start, job.fields, job.name).duration_s
+        self._job, self._fields, self._state = job, job.fields, start
         self._out = position.copy()
-        # A landing starts from wherever the drone is, which prepare could not know; its closed form is cheap.
-        self._end_s = job.duration_s if job.action == "fly" else landing_s(self._state, job.fields.params())
+        self._end_s = duration_s
+        self._checked, self._holding, self._recheck, self._blocked = True, False, None, None
 
     def rejoin(self, position: FloatArray) -> None:
         if self._state is None or self._job is None:
             return
         x, y, z, yaw = (float(position[i]) for i in self._pose)
         rotor = float(np.mean(position[self._rotors])) if len(self._rotors) else 0.0
-        # Where the axes stopped, at rest; the stage and the time cruised are kept.
+        # Where the axes stopped, at rest; the stage and the time cruised are kept. The rest of the flight is
+        # checked again from there before it goes on.
         self._state = replace(self._state, x=x, y=y, z=z, yaw=yaw, vz=0.0, wz=0.0, speed=0.0, rotor=rotor)
         self._out = position.copy()
+        self._checked, self._recheck, self._blocked = False, None, None
 
     def unload(self) -> None:
-        self._job = None
+        if self._state is not None:  # a stop ends the flight where it came to rest: say so, not the stage it was in
+            self._state = ended(self._state, self._fields.params())
+        self._job, self._recheck, self._blocked = None, None, None
 
     @property
     def job(self) -> FlightJob | None:
@@ -234,11 +294,13 @@ class DronePlanner(Planner):
         if self._state is None or self._job is None:
             raise JobError("no flight loaded")
         before = self._state
-        after = self._state = fly(before, self._fields.params(), dt_s, forward=motion is Motion.FORWARD)
+        forward = motion is Motion.FORWARD and self._checked  # unchecked: hold until pump has checked the rest
+        if not forward and not before.at_rest:
+            self._checked, self._recheck = False, None  # a hold brakes off the path the check followed
+        self._holding = not forward
+        after = self._state = fly(before, self._fields.params(), dt_s, forward=forward)
         out = self._out.copy()
-        # Clipped for float rounding only: the parameters were checked against these ranges.
-        pose = self._pose
-        out[pose] = np.clip((after.x, after.y, after.z, after.yaw), self.axes.min_pos[pose], self.axes.max_pos[pose])
+        out[self._pose] = self._rounded((after.x, after.y, after.z, after.yaw))
         velocity = np.zeros_like(out)
         velocity[self._pose] = (*after.velocity, after.wz)
         if len(self._rotors):
@@ -247,8 +309,39 @@ class DronePlanner(Planner):
             out[self._rotors] = rotors
         settled = not len(self._rotors) or bool(np.all(self._out[self._rotors] == out[self._rotors]))
         self._out = out
-        finished = after.finished and settled if motion is Motion.FORWARD else after.at_rest
+        finished = forward and after.finished and settled if motion is Motion.FORWARD else after.at_rest
         return StepResult(position=out, velocity=velocity, finished=finished)
+
+    def _rounded(self, pose: tuple[float, float, float, float]) -> FloatArray:
+        """The pose, brought inside the ranges where float rounding left it a hair outside; a pose further out
+        (which a checked flight never reaches) is sent as it is, for the limits layer to refuse."""
+        wanted = np.array(pose)
+        low, high = self.axes.min_pos[self._pose], self.axes.max_pos[self._pose]
+        inside = np.clip(wanted, low, high)
+        rounding = ROUNDING * np.maximum(1.0, np.abs(np.where(wanted > high, high, low)))
+        out: FloatArray = np.where(np.abs(inside - wanted) <= rounding, inside, wanted)
+        return out
+
+    def pump(self, budget_s: float) -> None:
+        """Check the rest of the flight from where a hold left the drone at rest, a little in each tick's slack."""
+        state = self._state
+        if self._checked or self._blocked is not None or state is None or self._job is None or not state.at_rest:
+            return
+        if self._recheck is None:  # reset by anything that changes the state or the parameters
+            self._recheck = walk(state, self._fields.params(), self._bounds)
+        deadline = time.perf_counter() + budget_s
+        try:
+            while time.perf_counter() < deadline:
+                next(self._recheck)
+        except StopIteration as done:
+            result: PathCheck = done.value
+            self._recheck = None
+            if result.excursion is None:
+                self._checked, self._end_s = True, state.t_s + result.duration_s
+            else:
+                self._blocked = (f"{self._describe(result.excursion)}: it hovers; `tetherctl drone set` or "
+                                 "`drone land` flies on, `stop` ends the flight")
+                log.warning("drone: the flight cannot go on from where it was held: %s", self._blocked)
 
     def _rotor_outputs(self, before: FlightState, after: FlightState, dt_s: float) -> FloatArray:
         b, a = before.velocity, after.velocity
@@ -274,7 +367,8 @@ class DronePlanner(Planner):
             return {}
         s = self._state
         return {"stage": int(s.stage), "stage_name": s.stage.name.lower(), "altitude_mm": round(s.z, 3),
-                "speed_mm_s": round(s.speed, 3), "heading_deg": round(math.degrees(s.yaw), 3)}
+                "speed_mm_s": round(s.speed, 3), "heading_deg": round(math.degrees(s.yaw), 3),
+                **({"blocked": self._blocked} if self._blocked is not None else {})}
 
     def topics(self) -> dict[str, Callable[[], dict[str, Any]]]:
         return {"pose": self._pose_sample}
@@ -294,18 +388,17 @@ class DronePlanner(Planner):
     def methods(self) -> dict[str, PlannerMethod]:
         async def set_flight(params: BaseModel) -> BaseModel:
             assert isinstance(params, FlightUpdate)
-            self._fields = self._merged(self._fields, params.model_dump(exclude_none=True), "drone.set")
+            fields = self._merged(self._fields, params.model_dump(exclude_none=True), "drone.set")
             if self._state is not None and self._job is not None:
-                state, flight = self._state, self._fields.params()
-                self._end_s = state.t_s + await asyncio.to_thread(estimate_s, state, flight)
+                # Checked and applied between two ticks, so the flight goes on from the very state checked.
+                self._go_on(self._state, fields, "drone.set")
+            self._fields = fields
             return self._result()
 
         async def land(params: BaseModel) -> BaseModel:
             if self._state is None or self._job is None:
                 raise JobError("no flight loaded: with the drone idle, `tetherctl drone land` loads a landing")
-            self._state = landing(self._state)
-            self._fields = self._fields.model_copy(update={"finish": "land"})
-            self._end_s = self._state.t_s + await asyncio.to_thread(estimate_s, self._state, self._fields.params())
+            self._go_on(landing(self._state), self._fields.model_copy(update={"finish": "land"}), "drone.land")
             return self._result()
 
         return {

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, replace
 from enum import IntEnum
 
-from tether.planners.ramp import Phases, approach_phases, duration, rest_to_rest_s, speed_phases, state_at
+from tether.planners.ramp import Phases, approach_phases, duration, speed_phases, state_at
 
 #: The thesis animates at 25 frames per second; its per-frame values become per-second rates with this.
 THESIS_FPS = 25.0
@@ -99,7 +99,7 @@ class FlightState:
 
 
 @dataclass(frozen=True)
-class _Piece:
+class Piece:
     """How each quantity moves until the next event: phase lists from the piece's start."""
 
     z: Phases
@@ -107,6 +107,7 @@ class _Piece:
     speed: Phases
     rotor: Phases
     until_s: float  # when the stage's condition is met (inf: not within this piece)
+    spin_up: bool = False  # the climb's first piece: the rotors reach hover speed on the ground
 
 
 def take_off(x: float, y: float, z: float, yaw: float, rotor: float = 0.0) -> FlightState:
@@ -121,7 +122,7 @@ def landing(state: FlightState) -> FlightState:
     return state
 
 
-def _piece(s: FlightState, p: FlightParams, forward: bool) -> _Piece:
+def next_piece(s: FlightState, p: FlightParams, forward: bool) -> Piece:
     climb = (p.climb_mm_s, p.climb_accel_mm_s2)
     # A quantity the stage does not move is brought to rest (it is at rest already unless a hold or a live change
     # caught it moving).
@@ -129,7 +130,7 @@ def _piece(s: FlightState, p: FlightParams, forward: bool) -> _Piece:
     still_yaw = speed_phases(s.wz, 0.0, p.yaw_accel_rad_s2)
     if not forward:  # pause or stop: everything slows to rest where it is; rotors keep their speed
         stop = speed_phases(s.speed, 0.0, p.accel_mm_s2)
-        return _Piece(still_z, still_yaw, stop, [], max(duration(still_z), duration(still_yaw), duration(stop)))
+        return Piece(still_z, still_yaw, stop, [], max(duration(still_z), duration(still_yaw), duration(stop)))
     hold_z = approach_phases(s.z, s.vz, p.height_mm, *climb)
     turn = approach_phases(s.yaw, s.wz, s.yaw0 + p.turn_rad, p.yaw_rate_rad_s, p.yaw_accel_rad_s2)
     to_speed = speed_phases(s.speed, p.speed_mm_s, p.accel_mm_s2)
@@ -137,25 +138,26 @@ def _piece(s: FlightState, p: FlightParams, forward: bool) -> _Piece:
     match s.stage:
         case Stage.CLIMB:
             if to_hover and s.z == s.z_start:  # the rotors reach hover speed before the drone leaves the ground
-                return _Piece(still_z, still_yaw, [], to_hover, duration(to_hover))
-            return _Piece(hold_z, still_yaw, [], to_hover, duration(hold_z))
+                return Piece(still_z, still_yaw, [], to_hover, duration(to_hover), spin_up=True)
+            # Ends with both at their goal (the rotors are there already, unless a live change moved hover speed).
+            return Piece(hold_z, still_yaw, [], to_hover, max(duration(hold_z), duration(to_hover)))
         case Stage.TURN:
-            return _Piece(hold_z, turn, to_speed, to_hover, duration(turn))
+            return Piece(hold_z, turn, to_speed, to_hover, duration(turn))
         case Stage.CRUISE:
             until = duration(to_speed) if to_speed else max(p.cruise_s - s.cruised_s, 0.0)
-            return _Piece(hold_z, turn, to_speed, to_hover, until)
+            return Piece(hold_z, turn, to_speed, to_hover, until)
         case Stage.BRAKE:
             stop = speed_phases(s.speed, 0.0, p.accel_mm_s2)
             until = max(duration(stop), duration(still_z), duration(still_yaw))
-            return _Piece(still_z, still_yaw, stop, to_hover, until)
+            return Piece(still_z, still_yaw, stop, to_hover, until)
         case Stage.DESCEND:
             down = approach_phases(s.z, s.vz, p.ground_mm, *climb)
-            return _Piece(down, still_yaw, [], to_hover, duration(down))
+            return Piece(down, still_yaw, [], to_hover, duration(down))
         case Stage.LANDED:
             spin = speed_phases(s.rotor, 0.0, p.rotor_accel_rad_s2)
-            return _Piece([], [], [], spin, duration(spin))
+            return Piece([], [], [], spin, duration(spin))
         case _:  # HOVERING: the flight is over
-            return _Piece(still_z, still_yaw, [], to_hover, math.inf)
+            return Piece(still_z, still_yaw, [], to_hover, math.inf)
 
 
 def _next_stage(s: FlightState, p: FlightParams) -> Stage:
@@ -179,39 +181,52 @@ def _breaks(phases: Phases, h: float) -> list[float]:
     return [t for t in ends if 0.0 < t < h]
 
 
-def _advance(s: FlightState, piece: _Piece, h: float) -> FlightState:
-    """Move every quantity ``h`` seconds along its piece."""
-    z, vz = state_at(s.z, s.vz, piece.z, h)
-    yaw, wz = state_at(s.yaw, s.wz, piece.yaw, h)
-    _, speed = state_at(0.0, s.speed, piece.speed, h)
-    _, rotor = state_at(0.0, s.rotor, piece.rotor, h)
-    # Forward along the turning heading: integral of speed(t) * (cos, sin) yaw(t) over the piece.
+def forward_xy(s: FlightState, piece: Piece, a: float, b: float) -> tuple[float, float]:
+    """How far (x, y) the drone flies between ``a`` and ``b`` seconds into ``piece``: the integral of
+    speed(t) * (cos, sin) yaw(t)."""
+    if not piece.yaw and s.wz == 0.0:  # a constant heading: the distance along it, exactly
+        distance = state_at(0.0, s.speed, piece.speed, b)[0] - state_at(0.0, s.speed, piece.speed, a)[0]
+        return distance * math.cos(s.yaw), distance * math.sin(s.yaw)
     # Quadrature on each stretch where heading and speed are smooth (split at their phase changes), in short
     # stretches so that a long step is as exact as many short ones.
-    cuts = {0.0, h, *_breaks(piece.yaw, h), *_breaks(piece.speed, h)}
-    edges = sorted(cuts)
+    edges = sorted({a, b, *(t for t in _breaks(piece.yaw, b) + _breaks(piece.speed, b) if t > a)})
     dx = dy = 0.0
-    for a, b in itertools.pairwise(edges):
-        n = max(1, math.ceil((b - a) / QUADRATURE_S))
+    for lo, hi in itertools.pairwise(edges):
+        n = max(1, math.ceil((hi - lo) / QUADRATURE_S))
         for k in range(n):
-            t0, width = a + (b - a) * k / n, (b - a) / n
+            t0, width = lo + (hi - lo) * k / n, (hi - lo) / n
             for node, weight in zip(_NODES, _WEIGHTS, strict=True):
                 heading, _ = state_at(s.yaw, s.wz, piece.yaw, t0 + node * width)
                 _, v = state_at(0.0, s.speed, piece.speed, t0 + node * width)
                 dx += weight * width * v * math.cos(heading)
                 dy += weight * width * v * math.sin(heading)
-    cruised = s.cruised_s + (h if s.stage is Stage.CRUISE and not piece.speed else 0.0)
-    return replace(s, t_s=s.t_s + h, x=s.x + dx, y=s.y + dy, z=z, vz=vz, yaw=yaw, wz=wz, speed=speed,
-                   rotor=rotor, cruised_s=cruised)
+    return dx, dy
 
 
-def _snap(s: FlightState, p: FlightParams, piece: _Piece) -> FlightState:
+def state_in(s: FlightState, piece: Piece, t: float, x: float, y: float) -> FlightState:
+    """The state ``t`` seconds into ``piece`` (which starts at ``s``), at (x, y)."""
+    z, vz = state_at(s.z, s.vz, piece.z, t)
+    yaw, wz = state_at(s.yaw, s.wz, piece.yaw, t)
+    _, speed = state_at(0.0, s.speed, piece.speed, t)
+    _, rotor = state_at(0.0, s.rotor, piece.rotor, t)
+    cruised = s.cruised_s + (t if s.stage is Stage.CRUISE and not piece.speed else 0.0)
+    return replace(s, t_s=s.t_s + t, x=x, y=y, z=z, vz=vz, yaw=yaw, wz=wz, speed=speed, rotor=rotor,
+                   cruised_s=cruised)
+
+
+def advance(s: FlightState, piece: Piece, h: float) -> FlightState:
+    """Move every quantity ``h`` seconds along its piece."""
+    dx, dy = forward_xy(s, piece, 0.0, h)
+    return state_in(s, piece, h, s.x + dx, s.y + dy)
+
+
+def _snap(s: FlightState, p: FlightParams, piece: Piece) -> FlightState:
     """At an event the quantity that arrived is exactly at its goal (float rounding aside)."""
     match s.stage:
-        case Stage.CLIMB if not piece.z:
+        case Stage.CLIMB if piece.spin_up:
             return replace(s, rotor=p.hover_rotor_rad_s)
         case Stage.CLIMB:
-            return replace(s, z=p.height_mm, vz=0.0)
+            return replace(s, z=p.height_mm, vz=0.0, rotor=p.hover_rotor_rad_s)
         case Stage.TURN:
             return replace(s, yaw=s.yaw0 + p.turn_rad, wz=0.0)
         case Stage.CRUISE if piece.speed:
@@ -234,16 +249,31 @@ def fly(s: FlightState, p: FlightParams, dt_s: float, forward: bool = True) -> F
     for _ in range(16):  # a tick crosses a few stage boundaries at most
         if left <= 0.0 or (forward and s.finished):
             break
-        piece = _piece(s, p, forward)
+        piece = next_piece(s, p, forward)
         if piece.until_s > left:
-            return _advance(s, piece, left)
-        s = _advance(s, piece, piece.until_s)
+            return advance(s, piece, left)
+        s = advance(s, piece, piece.until_s)
         left -= piece.until_s
         if not forward:  # at rest: hover for the rest of the tick
             return replace(s, vz=0.0, wz=0.0, speed=0.0, t_s=s.t_s + left)
-        s = _snap(s, p, piece)
-        s = replace(s, stage=_next_stage(s, p))
+        s = cross(s, p, piece)
     return s
+
+
+def cross(s: FlightState, p: FlightParams, piece: Piece) -> FlightState:
+    """At the end of ``piece``: what arrived is exactly at its goal, and the next stage begins when its condition
+    is met."""
+    s = _snap(s, p, piece)
+    return replace(s, stage=_next_stage(s, p))
+
+
+def ended(s: FlightState, p: FlightParams) -> FlightState:
+    """The flight as a stop leaves it, at rest: landed if it had landed or never lifted off (still where it took
+    off, its rotors short of hover speed), else hovering."""
+    if s.stage in (Stage.LANDED, Stage.HOVERING):
+        return s
+    grounded = s.z == s.z_start and s.rotor < p.hover_rotor_rad_s
+    return replace(s, stage=Stage.LANDED if grounded else Stage.HOVERING)
 
 
 def rotor_speeds(rotor: float, accel: tuple[float, float, float], yaw_share: float, count: int) -> list[float]:
@@ -254,20 +284,3 @@ def rotor_speeds(rotor: float, accel: tuple[float, float, float], yaw_share: flo
     thrust = math.sqrt(ax * ax + ay * ay + (az + G_MM_S2) ** 2) / G_MM_S2
     base = rotor * math.sqrt(thrust)
     return [base * (1.0 + yaw_share * (1 if i % 2 == 0 else -1)) for i in range(count)]
-
-
-def estimate_s(s: FlightState, p: FlightParams, step_s: float = 0.05, limit_s: float = 24 * 3600.0) -> float:
-    """How long the rest of the flight takes from ``s`` (stepping the same closed forms coarsely)."""
-    t0 = s.t_s
-    while not s.finished and s.t_s - t0 < limit_s:
-        s = fly(s, p, step_s)
-    return s.t_s - t0
-
-
-def landing_s(s: FlightState, p: FlightParams) -> float:
-    """How long a landing from ``s`` takes, in closed form (``s`` at rest or braking in a straight line)."""
-    brake = max(abs(s.speed) / p.accel_mm_s2, abs(s.vz) / p.climb_accel_mm_s2, abs(s.wz) / p.yaw_accel_rad_s2)
-    down = rest_to_rest_s(s.z + s.vz * abs(s.vz) / (2 * p.climb_accel_mm_s2) - p.ground_mm, p.climb_mm_s,
-                          p.climb_accel_mm_s2)
-    return brake + down + max(s.rotor, p.hover_rotor_rad_s) / p.rotor_accel_rad_s2
-

@@ -86,7 +86,7 @@ def test_drone_fly_hold_fly_land(tetherd: StartDaemon, capsys: pytest.CaptureFix
     daemon = tetherd(config_text=allowing_programs((EXAMPLES / "drone.toml").read_text(), EXAMPLES))
     # A short hop (the thesis's 10 cm/s climb to 180 cm takes 18 s each way), well inside the axes' limits.
     code, out, err = _ctl(capsys, daemon, "drone", "fly", "--height-mm", "400", "--climb-mm-s", "400",
-                          "--climb-accel-mm-s2", "300", "--cruise-s", "30")
+                          "--climb-accel-mm-s2", "300", "--cruise-s", "10")
     assert code == 0 and "loaded fly" in out and "running" in out, err
     _wait(capsys, daemon, lambda s: s["planner"]["stage_name"] == "cruise")
     code, out, err = _ctl(capsys, daemon, "drone", "hold")
@@ -105,6 +105,24 @@ def test_drone_fly_hold_fly_land(tetherd: StartDaemon, capsys: pytest.CaptureFix
     assert code == 1 and "cannot pause while idle" in err
     code, _, err = _ctl(capsys, daemon, "drone", "set", "--speed-mm-s", "9000")
     assert code == 1 and "speed_mm_s = 9000 is outside what axis x/y allows" in err
+
+
+def test_drone_land_from_a_hover_says_how_long_and_a_flight_out_of_range_is_refused(
+        tetherd: StartDaemon, capsys: pytest.CaptureFixture[str]) -> None:
+    daemon = tetherd(config_text=allowing_programs((EXAMPLES / "drone.toml").read_text(), EXAMPLES))
+    code, _, err = _ctl(capsys, daemon, "drone", "fly", "--cruise-s", "40")
+    assert code == 1 and "the flight leaves axis x's range in stage 2 cruise" in err and "beyond the maximum" in err
+    assert _status(capsys, daemon)["state"] == "idle"
+    code, out, err = _ctl(capsys, daemon, "drone", "fly", "--height-mm", "400", "--climb-mm-s", "400",
+                          "--climb-accel-mm-s2", "300", "--speed-mm-s", "500", "--cruise-s", "1", "--finish", "hover")
+    assert code == 0 and "running" in out, err
+    hovering = _wait(capsys, daemon, lambda s: s["state"] == "idle")
+    assert hovering["planner"]["stage_name"] == "hovering" and _axis(hovering, "z") == pytest.approx(400.0)
+    code, out, err = _ctl(capsys, daemon, "drone", "land")
+    # Down 400 mm at 300 mm/s² (a triangle: 2.3 s), then the rotors spin down from 600 rad/s at 800 rad/s².
+    assert code == 0 and "loaded land: about 3 s" in out, out + err
+    landed = _wait(capsys, daemon, lambda s: s["state"] == "idle")
+    assert landed["planner"]["stage_name"] == "landed" and _axis(landed, "z") == 0.0
 
 
 # ----- the plot on its own ----------------------------------------------------------------------------------
