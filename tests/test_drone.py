@@ -190,15 +190,26 @@ def test_a_whole_flight_through_the_limits_layer_with_rotors_within_theirs() -> 
     assert math.degrees(math.atan2(y, x)) == pytest.approx(20.0, abs=1.0)  # flew off along the new heading
 
 
-def test_stop_hovers_and_ends_the_job_then_a_land_job_brings_it_down() -> None:
+def _flying(flight: str, stage: str) -> Driver:
+    """The example drone flying ``flight``, just into ``stage``."""
     d = _drone()
-    d.load("cruise_s = 15.0\n")
+    d.load(flight)
     d.machine.fire(Event.START)
-    planner = d.machine.planner
-    _run_until(d, lambda: planner.snapshot()["stage_name"] == "cruise")
-    d.tick(100)
+    _run_until(d, lambda: d.machine.planner.snapshot()["stage_name"] == stage)
+    return d
+
+
+def _stopped_in(stage: str, ticks: int, flight: str = "cruise_s = 2.0\n") -> Driver:
+    """A flight stopped ``ticks`` into ``stage``, come to rest: the machine idle."""
+    d = _flying(flight, stage)
+    d.tick(ticks)
     d.machine.fire(Event.STOP)
     _run_until(d, lambda: d.machine.state.state is State.IDLE)
+    return d
+
+
+def test_stop_hovers_and_ends_the_job_then_a_land_job_brings_it_down() -> None:
+    d = _stopped_in("cruise", 100, "cruise_s = 15.0\n")
     z = d.machine.axes.index("z")
     assert d.written()[z] == pytest.approx(1800.0)  # hovering
     assert d.machine.limiter.position[d.machine.axes.index("rotor2")] > 500.0
@@ -247,11 +258,8 @@ def test_bad_flight_files_name_the_field() -> None:
 
 
 def test_reverse_is_not_a_drone_motion_it_hovers_and_pauses() -> None:
-    d = _drone()
-    d.load("cruise_s = 15.0\n")
-    d.machine.fire(Event.START)
+    d = _flying("cruise_s = 15.0\n", "cruise")
     planner = d.machine.planner
-    _run_until(d, lambda: planner.snapshot()["stage_name"] == "cruise")
     d.machine.fire(Event.REVERSE)
     _run_until(d, lambda: d.machine.state.state is State.PAUSED)
     assert planner.snapshot()["speed_mm_s"] == 0.0 and planner.snapshot()["altitude_mm"] == pytest.approx(1800.0)
@@ -408,11 +416,8 @@ def test_a_flight_is_checked_from_where_the_drone_is_not_from_home() -> None:
 
 
 def test_drone_set_that_would_leave_the_range_is_refused_and_the_flight_goes_on() -> None:
-    d = _drone()
-    d.load("cruise_s = 10.0\n")
-    d.machine.fire(Event.START)
+    d = _flying("cruise_s = 10.0\n", "cruise")
     planner = d.machine.planner
-    _run_until(d, lambda: planner.snapshot()["stage_name"] == "cruise")
     with pytest.raises(JobError, match=r"^drone.set: the flight leaves axis x's range in stage 2 cruise"):
         asyncio.run(planner.methods()["drone.set"].handler(FlightUpdate(cruise_s=30.0)))
     _run_until(d, lambda: d.machine.state.state is State.IDLE)
@@ -423,11 +428,9 @@ def test_a_hold_that_would_carry_the_flight_out_of_range_waits_hovering_until_to
     """A hold in the cruise brakes and accelerates again: the cruise still gets its time at speed, so the flight
     ends 10 m further on. Checked again where it came to rest, that no longer fits: it hovers, says why, and a
     landing brings it down where it is."""
-    d = _drone()
-    d.load("cruise_s = 15.6\nturn_deg = 0.0\n")  # ends 49 m out along x
-    d.machine.fire(Event.START)
+    d = _flying("cruise_s = 15.6\nturn_deg = 0.0\n", "cruise")  # ends 49 m out along x
     planner = d.machine.planner
-    _run_until(d, lambda: planner.snapshot()["stage_name"] == "cruise" and planner.snapshot()["speed_mm_s"] == 2500)
+    _run_until(d, lambda: planner.snapshot()["speed_mm_s"] == 2500)
     d.machine.fire(Event.PAUSE)
     _run_until(d, lambda: planner.snapshot()["speed_mm_s"] == 0.0)
     d.machine.fire(Event.RESUME)
@@ -444,14 +447,7 @@ def test_a_hold_that_would_carry_the_flight_out_of_range_waits_hovering_until_to
 
 def test_a_land_job_from_idle_knows_how_long_it_takes() -> None:
     """It used to plan the landing from the axes' home (on the ground: "about 0 s")."""
-    d = _drone()
-    d.load("cruise_s = 2.0\n")
-    d.machine.fire(Event.START)
-    planner = d.machine.planner
-    _run_until(d, lambda: planner.snapshot()["stage_name"] == "descend")
-    d.tick(300)
-    d.machine.fire(Event.STOP)
-    _run_until(d, lambda: d.machine.state.state is State.IDLE)
+    d = _stopped_in("descend", 300)
     altitude = d.written()[d.machine.axes.index("z")]
     assert 100.0 < altitude < 1800.0
     job = asyncio.run(d.machine.load(JobSource(name="land", text='action = "land"\n')))
@@ -463,24 +459,11 @@ def test_a_land_job_from_idle_knows_how_long_it_takes() -> None:
 
 
 def test_a_stop_in_the_descent_says_hovering_not_descending() -> None:
-    d = _drone()
-    d.load("cruise_s = 2.0\n")
-    d.machine.fire(Event.START)
-    planner = d.machine.planner
-    _run_until(d, lambda: planner.snapshot()["stage_name"] == "descend")
-    d.tick(300)
-    d.machine.fire(Event.STOP)
-    _run_until(d, lambda: d.machine.state.state is State.IDLE)
-    assert planner.snapshot()["stage_name"] == "hovering" and planner.snapshot()["stage"] == 6
+    d = _stopped_in("descend", 300)
+    assert d.machine.planner.snapshot()["stage_name"] == "hovering" and d.machine.planner.snapshot()["stage"] == 6
     assert _pose(d)["stage_name"] == "hovering"
-    # A flight stopped before it lifts off is on the ground, not hovering.
-    d = _drone()
-    d.load("cruise_s = 2.0\n")
-    d.machine.fire(Event.START)
-    d.tick(20)  # the rotors are spinning up
-    d.machine.fire(Event.STOP)
-    _run_until(d, lambda: d.machine.state.state is State.IDLE)
-    assert d.machine.planner.snapshot()["stage_name"] == "landed"
+    # A flight stopped before it lifts off (the rotors spinning up) is on the ground, not hovering.
+    assert _stopped_in("climb", 20).machine.planner.snapshot()["stage_name"] == "landed"
 
 
 def test_a_hold_at_the_top_of_the_climb_goes_on_to_the_turn() -> None:
