@@ -130,6 +130,7 @@ class Service:
         await self.preflight.warm()
         tasks = [loop.create_task(self._keep_journal(), name="journal"),
                  loop.create_task(self._supervise_core(), name="core-supervisor")]
+        self.interrupted_error = self.journal.own()  # None, or why another tetherd's journal is left alone
         try:
             await self._interruptible(self._load_interrupted())
             if self._stopping.is_set():
@@ -204,6 +205,7 @@ class Service:
         await asyncio.gather(*tasks, return_exceptions=True)
         await self.preflight.close()
         await self.core.close()
+        self.journal.release()
         keepalive.cancel()
         self.notifier.close()
 
@@ -438,7 +440,10 @@ class Service:
             self.server.routes = self.routes = self._routes()
         logging.getLogger("tether").setLevel(new.logging.level)
         if new.machine.name != self.settings.machine.name or new.journal.path != self.settings.journal.path:
-            self.journal = _journal_of(new)  # idle (checked above): no job's record is left behind
+            # Idle (checked above): no job's record is left behind. The new name's journal is owned afresh.
+            self.journal.release()
+            self.journal = _journal_of(new)
+            self.interrupted_error = self.journal.own()
         self.server.max_frame_bytes = new.server.max_frame_bytes
         self.server.max_connections = new.server.max_connections
         self.server.access_from(new.server)
