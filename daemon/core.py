@@ -162,8 +162,9 @@ class Core:
         job = planner.job
         if job is not self._job_of:
             self._job_of = job
+            # The duration as planned from where the axes are (begin), which the preflight could not know.
             self._job = None if job is None else JobView(next(self._job_ids), job.name, getattr(job, "path", None),
-                                                          job.duration_s, job.summary())
+                                                          planner.progress()[1], job.summary())
         return Snapshot(
             tick=machine.tick_index, t=now, started_ns=info.started_ns if info else self._last_started_ns,
             state=machine.state.state, reason=machine.state.reason, idle=machine.idle,

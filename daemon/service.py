@@ -81,6 +81,7 @@ class Service:
         # The job loaded from inline text (its JobView id), the text, and whether the journal holds it yet.
         self._inline: tuple[int, str, bool] | None = None
         self._journal_due = asyncio.Event()
+        self._journaled = False  # this tetherd wrote the record on disk (and clears it when its job ends)
         self._journal_state: State | None = None
         self.notifier = Notifier()
         self.watchdog = Watchdog(self.notifier, watchdog_interval_ns())
@@ -287,6 +288,7 @@ class Service:
             if job is not None and job.id == self._interrupted_job:
                 return None  # the interrupted job's record stays as it is until it is resumed
             self.interrupted = self.interrupted_error = None  # it was stopped or replaced: the journal moves on
+            self._journaled = True  # the record on disk is this tetherd's to replace or clear now
             self._changed()
         if job is None:
             return None
@@ -322,8 +324,12 @@ class Service:
                     await asyncio.to_thread(self.journal.keep_program, inline[1])
                     self._inline = (inline[0], inline[1], True)
                 await asyncio.to_thread(self.journal.write, record)
-            elif self.snapshot.job is None and self.interrupted is None and self.journal.path.exists():
+                self._journaled = True
+            elif self._journaled and self.snapshot.job is None:
+                # The job this tetherd journaled has ended. (A record it never wrote, an interrupted job still
+                # being loaded at start-up, is not its to clear.)
                 await asyncio.to_thread(self.journal.clear)
+                self._journaled = False
         except OSError as exc:
             log.error("cannot write the job journal %s: %s", self.journal.path, exc)
 

@@ -450,7 +450,8 @@ def test_a_land_job_from_idle_knows_how_long_it_takes() -> None:
     d = _stopped_in("descend", 300)
     altitude = d.written()[d.machine.axes.index("z")]
     assert 100.0 < altitude < 1800.0
-    job = asyncio.run(d.machine.load(JobSource(name="land", text='action = "land"\n')))
+    job = d.machine.planner.prepare(JobSource(name="land", text='action = "land"\n'))
+    d.machine.begin(job)
     assert job.duration_s > 1.0
     d.machine.fire(Event.START)
     ticks = d.index

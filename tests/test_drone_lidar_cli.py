@@ -119,8 +119,9 @@ def test_drone_land_from_a_hover_says_how_long_and_a_flight_out_of_range_is_refu
     hovering = _wait(capsys, daemon, lambda s: s["state"] == "idle")
     assert hovering["planner"]["stage_name"] == "hovering" and _axis(hovering, "z") == pytest.approx(400.0)
     code, out, err = _ctl(capsys, daemon, "drone", "land")
-    # Down 400 mm at 300 mm/s² (a triangle: 2.3 s), then the rotors spin down from 600 rad/s at 800 rad/s².
-    assert code == 0 and "loaded land: about 3 s" in out, out + err
+    # A landing is prepared apart from the live planner (in the preflight worker), from the settings' own flight
+    # (down 400 mm at 100 mm/s), not from the last flight's flags; the estimate is from where the drone hovers.
+    assert code == 0 and "loaded land: about 5 s" in out, out + err
     landed = _wait(capsys, daemon, lambda s: s["state"] == "idle")
     assert landed["planner"]["stage_name"] == "landed" and _axis(landed, "z") == 0.0
 

@@ -235,7 +235,7 @@ def test_stop_mid_scan_brings_the_head_to_rest_and_clear_after_estop_goes_on_to_
     d.machine.estop("test")
     d.machine.fire(Event.CLEAR)
     assert d.machine.state.state is State.READY
-    d.machine.fire(Event.START)
+    d.machine.fire(Event.RESUME)  # continue the scan (start would begin it again)
     for _ in range(5000):
         d.tick()
         if d.machine.state.state is not State.RUNNING:
