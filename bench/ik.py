@@ -1,17 +1,20 @@
-"""Benchmark: inverse kinematics for the spider's 12 servos (4 legs), constrained FABRIK against ikpy.
+"""Benchmark: inverse kinematics for the spider's 12 servos (4 legs), tether's solver against ikpy.
 
-    .venv/bin/python -m bench.ik [--ticks N] [--targets N]
+    .venv/bin/python -m bench.ik [--ticks N] [--targets N] [--smoke]
 
-Two target sets, both solved by both solvers in the same run with the same joint bounds (examples/spider.toml):
+Two target sets, solved in the same run with the same joint bounds (examples/spider.toml), the solvers taking
+turns on each target so a change of load on the host hits them alike:
 
 - per tick: the feet of the real gait planner walking forward and turning, tick by tick at 250 Hz. Each solver
-  starts from its own previous solution, as a planner would (FABRIK solves the 4 legs in one call; ikpy solves
+  starts from its own previous solution, as a planner would (tether solves the 4 legs in one call; ikpy solves
   each leg on its own);
-- cold: random reachable targets inside the workspace (away from the limits and from full stretch), each solved
+- cold: the feet of uniformly random angles within the joint limits (so every target is reachable), each solved
   from the configured seed.
 
-Accuracy is measured against the closed-form leg (tests/ik_oracle.py): foot error of each solver's angles, and
-how many targets each misses by more than 1 mm.
+Solvers: tether as the planner runs it (the closed form, the spider's legs allowing it), tether's general path
+(constrained FABRIK and its Gauss-Newton finish, what a chain without a closed form gets), and ikpy. Accuracy is
+measured against the closed-form leg (tests/ik_oracle.py): foot error of each solver's angles, and how many targets
+each misses by more than 1 mm. ``--smoke`` runs a tiny size in a few seconds (to catch a broken benchmark).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import argparse
 import asyncio
 import time
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 from ikpy.chain import Chain
@@ -31,11 +35,15 @@ from tether.daemon.settings import load_settings
 from tether.planners.base import Feedback, JobSource, Motion
 from tether.planners.gait import commands as c
 from tether.planners.gait.config import GaitOptions, build_chains, seed_angles
-from tether.planners.gait.fabrik import forward_kinematics, solve
+from tether.planners.gait.fabrik import forward_kinematics
+from tether.planners.gait.ik import Solver
 from tether.planners.gait.planner import GaitPlanner
 
 DT_S = 0.004
+TICK_US = DT_S * 1e6
 FAIL_MM = 1.0
+#: A solver: (targets of all legs (L, 3), start angles (L, J)) -> angles (L, J).
+Solve = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def ikpy_leg(options: GaitOptions, leg: str) -> Chain:
@@ -51,7 +59,32 @@ def ikpy_leg(options: GaitOptions, leg: str) -> Chain:
     return Chain(links, active_links_mask=[False] + [True] * len(joints) + [False])
 
 
-def walking_targets(ticks: int) -> np.ndarray:
+def ikpy_solver(options: GaitOptions) -> Solve:
+    """Four ikpy solves, each leg's target turned into its mount frame."""
+    legs = list(options.legs)
+    chains = [ikpy_leg(options, leg) for leg in legs]
+    mounts = [(np.array(options.legs[leg].mount_mm), options.legs[leg].mount_yaw_rad) for leg in legs]
+
+    def solve(target: np.ndarray, start: np.ndarray) -> np.ndarray:
+        out = np.empty_like(start)
+        for i, chain in enumerate(chains):
+            mount, yaw = mounts[i]
+            d = target[i] - mount
+            local = [np.cos(yaw) * d[0] + np.sin(yaw) * d[1], -np.sin(yaw) * d[0] + np.cos(yaw) * d[1], d[2]]
+            solution = chain.inverse_kinematics(local, initial_position=np.concatenate([[0.0], start[i], [0.0]]))
+            out[i] = solution[1:-1]
+        return out
+
+    return solve
+
+
+def tether_solver(options: GaitOptions, closed_form: bool) -> Solve:
+    solver = Solver(build_chains(options), iterations=options.iterations, tolerance_mm=options.tolerance_mm,
+                    closed_form=closed_form)
+    return lambda target, start: solver.solve(target, start).angles
+
+
+def walking_targets(ticks: int, phase_s: float) -> np.ndarray:
     """Body-frame foot targets (ticks, 4, 3) of the gait planner standing up, walking forward, then turning."""
     settings = load_settings(SPIDER)
     axes = axis_spec(settings)
@@ -66,31 +99,25 @@ def walking_targets(ticks: int) -> np.ndarray:
     for handler, command in zip(handlers, commands, strict=True):
         asyncio.run(handler(command))
         ticks_of_phase = []
-        for _ in range(int(10.0 / DT_S)):
+        for _ in range(int(phase_s / DT_S)):
             planner.step(DT_S, Motion.FORWARD, feedback)
             ticks_of_phase.append(planner._to_body(planner.feet))
         phases.append(ticks_of_phase)
-    # Consecutive ticks from the middle of the walk and of the turn (the solver warm-starts from the last one).
+    # Consecutive ticks from the end of the walk and of the turn (the solver warm-starts from the last one).
     half = ticks // 2
     return np.array(phases[1][-half:] + phases[2][-(ticks - half):])
 
 
 def cold_targets(options: GaitOptions, count: int, rng: np.random.Generator) -> np.ndarray:
     chains = build_chains(options)
-    low, high = chains.lower + 0.15, chains.upper - 0.15
-    high[:, 2] = np.minimum(high[:, 2], -0.8)
-    out = []
-    while len(out) < count:
-        joints = forward_kinematics(chains, rng.uniform(low, high))
-        reach = np.hypot(*(joints[:, -1, :2] - joints[:, 0, :2]).T)
-        if np.all(reach >= options.joints_of("leg1")[0].bone_mm[0] + 10.0):
-            out.append(joints[:, -1])
-    return np.array(out)
+    return np.array([forward_kinematics(chains, rng.uniform(chains.lower, chains.upper))[:, -1]
+                     for _ in range(count)])
 
 
-def errors(options: GaitOptions, legs: list[str], targets: np.ndarray, angles: np.ndarray) -> np.ndarray:
+def errors(options: GaitOptions, targets: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """Foot error (mm) of each solution, by the closed-form forward kinematics; also checks the closed form
     itself reaches each target (so every target counted is reachable)."""
+    legs = list(options.legs)
     out = np.empty(targets.shape[:2])
     for k in range(len(targets)):
         for i, leg in enumerate(legs):
@@ -99,69 +126,65 @@ def errors(options: GaitOptions, legs: list[str], targets: np.ndarray, angles: n
     return out
 
 
-def run_fabrik(options: GaitOptions, targets: np.ndarray, warm: bool) -> tuple[np.ndarray, np.ndarray]:
-    chains, seed = build_chains(options), seed_angles(options)
-    angles = np.empty(targets.shape)
-    times = np.empty(len(targets))
-    start = seed
+def run(rows: dict[str, tuple[Solve, np.ndarray]], targets: np.ndarray,
+        warm: bool) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each row's angles and time (ns) per target: its solver from its seed (then, when ``warm``, from its previous
+    solution), the rows taking turns target by target."""
+    out = {name: (np.empty(targets.shape), np.empty(len(targets))) for name in rows}
+    starts = {name: seed for name, (_, seed) in rows.items()}
     for k, target in enumerate(targets):
-        t0 = time.perf_counter_ns()
-        solution = solve(chains, target, start, iterations=options.iterations, tolerance_mm=options.tolerance_mm)
-        times[k] = time.perf_counter_ns() - t0
-        angles[k] = solution.angles
-        start = solution.angles if warm else seed
-    return angles, times
-
-
-def run_ikpy(options: GaitOptions, legs: list[str], targets: np.ndarray, warm: bool,
-             zero_start: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    chains = [ikpy_leg(options, leg) for leg in legs]
-    seed = np.zeros((len(legs), 3)) if zero_start else seed_angles(options)
-    mounts = [(np.array(options.legs[leg].mount_mm), options.legs[leg].mount_yaw_rad) for leg in legs]
-    angles = np.empty(targets.shape)
-    times = np.empty(len(targets))
-    start = [np.concatenate([[0.0], seed[i], [0.0]]) for i in range(len(legs))]
-    for k, target in enumerate(targets):
-        t0 = time.perf_counter_ns()
-        for i, chain in enumerate(chains):
-            mount, yaw = mounts[i]
-            d = target[i] - mount
-            local = [np.cos(yaw) * d[0] + np.sin(yaw) * d[1], -np.sin(yaw) * d[0] + np.cos(yaw) * d[1], d[2]]
-            solution = chain.inverse_kinematics(local, initial_position=start[i])
-            angles[k, i] = solution[1:-1]
+        for name, (solve, _) in rows.items():
+            t0 = time.perf_counter_ns()
+            angles = solve(target, starts[name])
+            out[name][1][k] = time.perf_counter_ns() - t0
+            out[name][0][k] = angles
             if warm:
-                start[i] = solution
-        times[k] = time.perf_counter_ns() - t0
-    return angles, times
+                starts[name] = angles
+    return out
 
 
-def report(name: str, options: GaitOptions, legs: list[str], targets: np.ndarray, warm: bool) -> None:
-    fabrik_angles, fabrik_ns = run_fabrik(options, targets, warm)
-    ikpy_angles, ikpy_ns = run_ikpy(options, legs, targets, warm)
-    rows = [("FABRIK (4 legs)", fabrik_angles, fabrik_ns), ("ikpy (4 solves)", ikpy_angles, ikpy_ns)]
-    if not warm:  # ikpy as it is usually called: from its default start, all joints at 0
-        rows.append(("ikpy, start at 0", *run_ikpy(options, legs, targets, warm, zero_start=True)))
-    print(f"\n{name}: {len(targets)} ticks x {len(legs)} legs")
-    print(f"{'solver':<18}{'p50 us':>10}{'p99 us':>10}{'median mm':>12}{'max mm':>10}{'> 1 mm':>8}")
-    for solver, angles, ns in rows:
-        err = errors(options, legs, targets, angles)
-        print(f"{solver:<18}{np.percentile(ns, 50) / 1e3:>10.0f}{np.percentile(ns, 99) / 1e3:>10.0f}"
-              f"{np.median(err):>12.2e}{err.max():>10.3f}{int((err > FAIL_MM).sum()):>8}")
-    print(f"{'':18}p50: ikpy / FABRIK = {np.percentile(ikpy_ns, 50) / np.percentile(fabrik_ns, 50):.0f}x")
+def report(title: str, options: GaitOptions, targets: np.ndarray, rows: dict[str, tuple[Solve, np.ndarray]],
+           warm: bool) -> dict[str, np.ndarray]:
+    """Print one table; returns each row's times (ns)."""
+    print(f"\n{title}: {len(targets)} ticks x {targets.shape[1]} legs")
+    print(f"{'solver':<26}{'p50 us':>9}{'p99 us':>9}{'median mm':>11}{'max mm':>9}{'> 1 mm':>8}")
+    times = {}
+    for name, (angles, ns) in run(rows, targets, warm).items():
+        err = errors(options, targets, angles)
+        print(f"{name:<26}{np.percentile(ns, 50) / 1e3:>9.1f}{np.percentile(ns, 99) / 1e3:>9.1f}"
+              f"{np.median(err):>11.2e}{err.max():>9.3f}{int((err > FAIL_MM).sum()):>8}")
+        times[name] = ns
+    return times
+
+
+def ratio(times: dict[str, np.ndarray], peer: str, name: str) -> str:
+    return f"{np.percentile(times[peer], 50) / np.percentile(times[name], 50):.0f}x"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ticks", type=int, default=400)
     parser.add_argument("--targets", type=int, default=250)
+    parser.add_argument("--smoke", action="store_true", help="a tiny size, a few seconds")
     args = parser.parse_args()
+    ticks, count, phase_s = (20, 10, 1.0) if args.smoke else (args.ticks, args.targets, 10.0)
     warnings.filterwarnings("ignore")  # ikpy warns about the fixed origin link on every chain
     options = spider_options()
-    legs = list(options.legs)
-    report("per tick, walking (warm start)", options, legs, walking_targets(args.ticks), warm=True)
-    report("cold, random reachable targets", options, legs, cold_targets(options, args.targets,
-                                                                         np.random.default_rng(1)), warm=False)
-
+    seed = seed_angles(options)
+    tether, fabrik, ikpy = (tether_solver(options, closed_form=True), tether_solver(options, closed_form=False),
+                            ikpy_solver(options))
+    rows = {"tether (closed form)": (tether, seed), "tether, FABRIK path": (fabrik, seed),
+            "ikpy (4 solves)": (ikpy, seed)}
+    walk = report("per tick, walking (warm start)", options, walking_targets(ticks, phase_s), rows, warm=True)
+    p99 = np.percentile(walk["tether (closed form)"], 99) / 1e3
+    print(f"p50: ikpy / tether = {ratio(walk, 'ikpy (4 solves)', 'tether (closed form)')} (target >= 150x), "
+          f"ikpy / FABRIK path = {ratio(walk, 'ikpy (4 solves)', 'tether, FABRIK path')}; "
+          f"tether p99 {p99:.0f} us = {100 * p99 / TICK_US:.1f} % of a 250 Hz tick (target <= 5 %)")
+    rows["ikpy, start at 0"] = (ikpy, np.zeros_like(seed))  # as ikpy is usually called
+    cold = report("cold, random reachable targets (any angles within the limits)", options,
+                  cold_targets(options, count, np.random.default_rng(1)), rows, warm=False)
+    print(f"p50: ikpy / tether = {ratio(cold, 'ikpy (4 solves)', 'tether (closed form)')} (target >= 100x), "
+          f"ikpy / FABRIK path = {ratio(cold, 'ikpy (4 solves)', 'tether, FABRIK path')}")
 
 if __name__ == "__main__":
     main()

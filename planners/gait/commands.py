@@ -15,7 +15,6 @@ the robot under live control after the last one (an empty script with ``live = t
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -25,6 +24,9 @@ GaitKind = Literal["creep", "trot"]
 PoseName = Literal["stand", "sit", "rest"]
 
 DEFAULT_SPEED_MM_S = 15.0
+#: Foot targets must lie within this (mm) of the body frame's origin on every axis: beyond any leg, and the squares
+#: of coordinates past it would lose the millimetre.
+MAX_TARGET_MM = 1e6
 DEFAULT_YAW_RATE_RAD_S = 0.08
 
 #: Unit (vx, vy, yaw) of each direction: linear ones scale by the speed, turns by the yaw rate.
@@ -73,15 +75,9 @@ class VelocityReply(Reply):
 
 class ReachParams(Params):
     leg: str
-    x_mm: float
-    y_mm: float
-    z_mm: float
-
-    @model_validator(mode="after")
-    def _finite(self) -> ReachParams:
-        if not all(math.isfinite(v) for v in (self.x_mm, self.y_mm, self.z_mm)):
-            raise ValueError("coordinates must be finite numbers")
-        return self
+    x_mm: float = Field(ge=-MAX_TARGET_MM, le=MAX_TARGET_MM, allow_inf_nan=False)
+    y_mm: float = Field(ge=-MAX_TARGET_MM, le=MAX_TARGET_MM, allow_inf_nan=False)
+    z_mm: float = Field(ge=-MAX_TARGET_MM, le=MAX_TARGET_MM, allow_inf_nan=False)
 
 
 class ReachReply(Reply):

@@ -95,7 +95,8 @@ class GaitOptions(Model):
     joint_speed_fraction: float = Field(0.9, gt=0.0, le=1.0, description="share of each servo's speed and "
                                         "acceleration limit the planner itself stays within")
     iterations: int = Field(ITERATIONS, ge=1, le=1000, description="FABRIK iterations per solve (the thesis's 10)")
-    tolerance_mm: float = Field(TOLERANCE_MM, gt=0.0, le=10.0, description="FABRIK stops early within this")
+    tolerance_mm: float = Field(TOLERANCE_MM, gt=0.0, le=10.0, description="FABRIK stops early within this; a foot "
+                                "still farther from its target is searched for from a grid of starts")
 
     @model_validator(mode="after")
     def _check(self) -> GaitOptions:

@@ -1,7 +1,8 @@
 """Constrained FABRIK (the thesis, section 5.3): inverse kinematics for chains of servos, all chains in one call.
 
 A servo turns in one plane only, within a limited angle. Each joint j turns about an axis fixed in its parent's
-frame, and its bone (joint j to joint j+1) lies in the plane through the joint perpendicular to that axis. One solve:
+frame, and its bone (joint j to joint j+1) lies in the plane through the joint perpendicular to that axis. One run
+(``reach``):
 
 1. reference planes: the root joint is turned toward the target first (the thesis's link between J1 and the
    target: for a leg, the coxa by atan2), which puts the rest of the chain in the vertical plane through J1 and the
@@ -13,6 +14,9 @@ frame, and its bone (joint j to joint j+1) lies in the plane through the joint p
    range, and the bone laid at that angle; so the end of the chain is the closest point the limited chain reaches.
 
 Steps 2 and 3 repeat up to ``iterations`` times (the thesis's 10) or until every chain is within ``tolerance_mm``.
+On its own FABRIK can stall short of a reachable target (a clamped joint undoes what the reach did, or the seed's
+branch cannot get there) and converges slowly at the end; ``ik`` finishes each run with Newton steps (``refine``)
+and, for a chain still short, searches from other starts.
 
 Every array has the chains first: L chains of J joints, positions in mm in one frame (the robot's body frame).
 The per-joint loops are over J (a handful); everything inside them is vectorized over the chains.
@@ -65,6 +69,11 @@ class Chains:
         object.__setattr__(self, "step", step)
         object.__setattr__(self, "first", self.frame @ basis[:, 0])
 
+    def take(self, rows: np.ndarray) -> Chains:
+        """The chains at ``rows`` (repeats allowed: the same leg tried from several starts)."""
+        return Chains(root=self.root[rows], frame=self.frame[rows], axis=self.axis[rows], bone=self.bone[rows],
+                      lower=self.lower[rows], upper=self.upper[rows])
+
     @property
     def count(self) -> int:
         return int(self.root.shape[0])
@@ -74,20 +83,7 @@ class Chains:
         return int(self.axis.shape[1])
 
 
-@dataclass(frozen=True)
-class Solution:
-    angles: FloatArray  # (L, J) rad, root joint first, each within its limits
-    joints: FloatArray  # (L, J + 1, 3) mm: every joint from the root to the end (the foot)
-    reached: np.ndarray  # (L,) bool: the end is within the tolerance of the target
-    error_mm: FloatArray  # (L,) distance from the end to the target
-    iterations: int
-
-    @property
-    def foot(self) -> FloatArray:
-        return np.asarray(self.joints[:, -1])
-
-
-class _Pose:
+class Pose:
     """A chain configuration being worked on: angles, joint positions and each joint's turned basis."""
 
     def __init__(self, chains: Chains, angles: FloatArray) -> None:
@@ -147,19 +143,19 @@ def _norm(v: FloatArray) -> FloatArray:
 
 def forward_kinematics(chains: Chains, angles: FloatArray) -> FloatArray:
     """Joint positions (L, J + 1, 3), root first, for the given angles."""
-    return _Pose(chains, np.array(angles, dtype=float)).joints
+    return Pose(chains, np.array(angles, dtype=float)).joints
 
 
-def solve(chains: Chains, target: FloatArray, seed: FloatArray, *, iterations: int = ITERATIONS,
-          tolerance_mm: float = TOLERANCE_MM) -> Solution:
-    """Servo angles that put each chain's end on its target, or as close as the limits allow.
 
-    ``seed`` (L, J) is where the search starts: the previous solution, or a configuration whose bends are on the
-    wanted knee branch. The branch is kept: before reaching, the root and the joint after it are turned so the end
+def reach(chains: Chains, target: FloatArray, seed: FloatArray, *, iterations: int = ITERATIONS,
+          tolerance_mm: float = TOLERANCE_MM) -> tuple[Pose, int]:
+    """FABRIK from ``seed`` (L, J): the chains' pose after at most ``iterations`` iterations, and how many ran.
+
+    The seed's bends pick the knee branch: before reaching, the root and the joint after it are turned so the end
     points at the target with the seed's bends, which puts the knee on the seed's side of the line to the target.
     """
     n = chains.joints
-    pose = _Pose(chains, np.array(seed, dtype=float))
+    pose = Pose(chains, np.array(seed, dtype=float))
     for j in range(min(n - 1, 2)):  # step 1: the reference planes, root first
         pose.angles[:, j] = pose.aimed(j, target)
         pose.lay(j)
@@ -191,9 +187,4 @@ def solve(chains: Chains, target: FloatArray, seed: FloatArray, *, iterations: i
             g = pose.place(j, g, theta)
         error = _norm(joints[:, -1] - target)
         done += 1
-    return Solution(angles=pose.angles, joints=joints, reached=error <= max(tolerance_mm, REACHED_MM),
-                    error_mm=error, iterations=done)
-
-
-#: A foot this close to its target counts as there (mm), whatever the early-exit tolerance.
-REACHED_MM = 0.1
+    return pose, done

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pydantic import BaseModel
 
 from tether.planners.gait.config import GaitOptions, build_chains, seed_angles
-from tether.planners.gait.fabrik import forward_kinematics, solve
+from tether.planners.gait.fabrik import forward_kinematics
+from tether.planners.gait.ik import Solver
 
 
 class IkReport(BaseModel):
@@ -29,8 +30,7 @@ def solve_leg(options: GaitOptions, leg: str, target: tuple[float, float, float]
     targets = forward_kinematics(chains, seed)[:, -1]  # the other legs stay where they are: only leg i is asked
     i = list(options.legs).index(leg)
     targets[i] = target
-    solution = solve(chains, targets, seed, iterations=options.iterations,
-                     tolerance_mm=options.tolerance_mm)
+    solution = Solver(chains, iterations=options.iterations, tolerance_mm=options.tolerance_mm).solve(targets, seed)
     return IkReport(leg=leg, axes=[f"{leg}.{j.name}" for j in options.joints_of(leg)],
                     angles_rad=solution.angles[i].tolist(), joints=solution.joints[i].tolist(),
                     foot=solution.foot[i].tolist(), target=list(target), reached=bool(solution.reached[i]),

@@ -37,7 +37,7 @@ from tether.planners.base import (
 )
 from tether.planners.gait import commands as c
 from tether.planners.gait.config import GaitOptions, build_chains, check_axes, seed_angles
-from tether.planners.gait.fabrik import Chains, Solution, forward_kinematics, solve
+from tether.planners.gait.fabrik import forward_kinematics
 from tether.planners.gait.gait import (
     Schedule,
     schedule,
@@ -48,6 +48,7 @@ from tether.planners.gait.gait import (
     swing_point,
     touchdown,
 )
+from tether.planners.gait.ik import Solution, Solver
 from tether.planners.gait.motion import PositionFollower, RateFollower, bump, min_jerk
 from tether.planners.programs import read_program
 
@@ -122,6 +123,7 @@ class GaitPlanner(Planner):
         self.legs = list(options.legs)
         self.chains = build_chains(options)
         self.seed = seed_angles(options)
+        self.ik = Solver(self.chains, iterations=options.iterations, tolerance_mm=options.tolerance_mm)
         self.columns = np.array([[axes.index(f"{leg}.{j.name}") for j in options.joints_of(leg)]
                                  for leg in self.legs])
         mounts = self.chains.root
@@ -499,8 +501,7 @@ class GaitPlanner(Planner):
 
     def _solve(self) -> FloatArray:
         targets = self._to_body(self.feet)
-        solution = solve(self.chains, targets, self.angles, iterations=self.o.iterations,
-                         tolerance_mm=self.o.tolerance_mm)
+        solution = self.ik.solve(targets, self.angles)
         self.last_solution = solution
         worst = int(np.argmax(solution.error_mm))
         if solution.error_mm[worst] > MISS_MM:
@@ -554,9 +555,9 @@ class GaitPlanner(Planner):
     def _check_reachable(self, body_targets: FloatArray, what: list[str]) -> None:
         """Refuse when any of ``body_targets`` (K*L, 3: K batches of all legs) is out of reach."""
         batches = len(body_targets) // len(self.legs)
-        chains = _tiled(self.chains, batches)
-        solution = solve(chains, body_targets, np.tile(self.seed, (batches, 1)), iterations=max(self.o.iterations, 50),
-                         tolerance_mm=self.o.tolerance_mm)
+        solver = self.ik if batches == 1 else Solver(self.chains.take(np.tile(np.arange(len(self.legs)), batches)),
+                                                     iterations=self.o.iterations, tolerance_mm=self.o.tolerance_mm)
+        solution = solver.solve(body_targets, np.tile(self.seed, (batches, 1)))
         bad = np.flatnonzero(solution.error_mm > MISS_MM)
         if bad.size:
             k = int(bad[0])
@@ -722,8 +723,7 @@ class GaitPlanner(Planner):
     def _reach_solution(self, leg: int, target: FloatArray) -> Solution:
         targets = self._to_body(self.feet)
         targets[leg] = target
-        solution = solve(self.chains, targets, self.angles, iterations=max(self.o.iterations, 50),
-                         tolerance_mm=self.o.tolerance_mm)
+        solution = self.ik.solve(targets, self.angles)
         if solution.error_mm[leg] > MISS_MM:
             raise JobError(f"{self.legs[leg]}: cannot reach ({target[0]:.1f}, {target[1]:.1f}, {target[2]:.1f}) mm: "
                            f"{solution.error_mm[leg]:.1f} mm short, {self._why(solution.angles[leg], leg)}",
@@ -775,13 +775,4 @@ class GaitPlanner(Planner):
     def _feet_sample(self) -> dict[str, Any]:
         return {"legs": self.legs, "ground_mm": self.feet.tolist(), "body_mm": self._to_body(self.feet).tolist(),
                 "swinging": self.swinging.tolist(), "sway_mm": self.sway.value.tolist()}
-
-
-def _tiled(chains: Chains, batches: int) -> Chains:
-    """The same legs ``batches`` times over, to check many targets per leg in one solve."""
-    if batches == 1:
-        return chains
-    return Chains(root=np.tile(chains.root, (batches, 1)), frame=np.tile(chains.frame, (batches, 1, 1)),
-                  axis=np.tile(chains.axis, (batches, 1, 1)), bone=np.tile(chains.bone, (batches, 1, 1)),
-                  lower=np.tile(chains.lower, (batches, 1)), upper=np.tile(chains.upper, (batches, 1)))
 
