@@ -13,13 +13,22 @@ from tether.planners.gait.commands import (
     DEFAULT_SPEED_MM_S,
     DEFAULT_YAW_RATE_RAD_S,
     DIRECTIONS,
+    MAX_TARGET_MM,
     PoseReply,
     ReachReply,
     VelocityReply,
 )
-from tether.protocol.cli import EXIT_ERROR, EXIT_OK, CommandFactory, _finite_float, _print_json, _Rpc
+from tether.protocol.cli import EXIT_ERROR, EXIT_OK, CommandFactory, _finite_float, _Rpc
 
 EXIT_UNREACHED = 1
+
+
+def _coordinate_mm(text: str) -> float:
+    """A foot target's coordinate: finite and within the solver's range (refused up front, as a usage error)."""
+    value = _finite_float(text)
+    if abs(value) > MAX_TARGET_MM:
+        raise argparse.ArgumentTypeError(f"must be within ±{MAX_TARGET_MM:g} mm, not {text}")
+    return value
 
 
 def _mm(values: list[float]) -> str:
@@ -60,8 +69,9 @@ def _ik(args: argparse.Namespace, out: Console) -> int:
     except KeyError as exc:
         err.print(f"error: {exc.args[0]}", soft_wrap=True)
         return EXIT_ERROR
-    if args.json:
-        _print_json(out, report.model_dump(mode="json", exclude={"leg", "axes", "target", "iterations"}))
+    if args.json:  # allow_nan=False: a NaN would be a solver bug, never invalid JSON on stdout
+        out.print_json(data=report.model_dump(mode="json", exclude={"leg", "axes", "target", "iterations"}),
+                       allow_nan=False)
     else:
         table = Table(title=f"{report.leg} to {_mm(report.target)} mm (body frame)", title_justify="left")
         table.add_column("joint")
@@ -102,7 +112,7 @@ def register(command: CommandFactory) -> None:
                          lambda a: {"leg": a.leg, "x_mm": a.x, "y_mm": a.y, "z_mm": a.z}))
     reach.add_argument("leg", metavar="LEG")
     for name in ("x", "y", "z"):
-        reach.add_argument(name, metavar=name.upper(), type=_finite_float)
+        reach.add_argument(name, metavar=name.upper(), type=_coordinate_mm)
 
     pose = command("pose", "stand, sit or rest; optionally a body height and tilt",
                    _Rpc("pose", PoseReply, _render_pose,
@@ -117,5 +127,5 @@ def register(command: CommandFactory) -> None:
                  "exit 1 when it cannot be reached", offline=_ik)
     ik.add_argument("leg", metavar="LEG")
     for name in ("x", "y", "z"):
-        ik.add_argument(name, metavar=name.upper(), type=_finite_float)
+        ik.add_argument(name, metavar=name.upper(), type=_coordinate_mm)
     ik.add_argument("--config", required=True, metavar="FILE", help="settings file with the gait planner's legs")

@@ -356,6 +356,34 @@ def test_tetherctl_ik_offline() -> None:
     assert "not 'gait'" in tetherctl("ik", "leg1", "0", "0", "0", "--config", str(printer)).stderr
 
 
+def strict_json(text: str) -> object:
+    """json.loads that refuses NaN and Infinity (which Python's json would read, and other parsers refuse)."""
+    def refuse(name: str) -> object:
+        raise ValueError(f"{name} in JSON output")
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.parametrize("coordinate", ["1e308", "-1e7", "nan", "inf"])
+def test_tetherctl_ik_refuses_out_of_range_numbers_up_front(coordinate: str) -> None:
+    """Issue 21: `tetherctl ik leg1 1e308 1e308 1e308 --json` printed numpy overflow warnings and bare NaN."""
+    refused = tetherctl("ik", "leg1", "--config", str(SPIDER), "--json", "--", coordinate, coordinate, coordinate)
+    assert refused.returncode == 2  # a usage error
+    assert refused.stdout == ""
+    assert "argument X: must be" in refused.stderr and "Warning" not in refused.stderr
+    # The RPC refuses the same, naming the field.
+    with pytest.raises(ValueError, match="x_mm"):
+        c.ReachParams(leg="leg1", x_mm=float(coordinate), y_mm=0.0, z_mm=0.0)
+
+
+def test_tetherctl_ik_json_is_strict_json_at_the_edge_of_the_range() -> None:
+    edge = tetherctl("ik", "leg1", "--config", str(SPIDER), "--json", "--", "1e6", "-1e6", "1e6")
+    assert edge.returncode == 1, edge.stderr  # far out of reach, and said so in valid JSON
+    report = strict_json(edge.stdout)
+    assert isinstance(report, dict) and report["reached"] is False
+    assert report["error_mm"] == pytest.approx(np.linalg.norm(np.array([1e6, -1e6, 1e6]) - report["foot"]))
+    assert "Warning" not in edge.stderr
+
+
 @pytest.mark.slow
 def test_tetherctl_drives_the_simulated_spider(tetherd: StartDaemon) -> None:
     daemon: Daemon = tetherd(config_text=allowing_programs(SPIDER.read_text(), SPIDER.parent))
