@@ -127,15 +127,16 @@ def errors(options: GaitOptions, targets: np.ndarray, angles: np.ndarray) -> np.
 
 
 def run(rows: dict[str, tuple[Solve, np.ndarray]], targets: np.ndarray,
-        warm: bool) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Each row's angles and time (ns) per target: its solver from its seed (then, when ``warm``, from its previous
-    solution), the rows taking turns target by target."""
-    out = {name: (np.empty(targets.shape), np.empty(len(targets))) for name in rows}
+        warm: bool) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Each row's angles, wall time and CPU time (ns) per target: its solver from its seed (then, when ``warm``,
+    from its previous solution), the rows taking turns target by target."""
+    out = {name: (np.empty(targets.shape), np.empty(len(targets)), np.empty(len(targets))) for name in rows}
     starts = {name: seed for name, (_, seed) in rows.items()}
     for k, target in enumerate(targets):
         for name, (solve, _) in rows.items():
-            t0 = time.perf_counter_ns()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             angles = solve(target, starts[name])
+            out[name][2][k] = time.thread_time_ns() - c0
             out[name][1][k] = time.perf_counter_ns() - t0
             out[name][0][k] = angles
             if warm:
@@ -144,21 +145,22 @@ def run(rows: dict[str, tuple[Solve, np.ndarray]], targets: np.ndarray,
 
 
 def report(title: str, options: GaitOptions, targets: np.ndarray, rows: dict[str, tuple[Solve, np.ndarray]],
-           warm: bool) -> dict[str, np.ndarray]:
-    """Print one table; returns each row's times (ns)."""
+           warm: bool) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Print one table; returns each row's wall and CPU times (ns)."""
     print(f"\n{title}: {len(targets)} ticks x {targets.shape[1]} legs")
-    print(f"{'solver':<26}{'p50 us':>9}{'p99 us':>9}{'median mm':>11}{'max mm':>9}{'> 1 mm':>8}")
+    print(f"{'solver':<22}{'p50 us':>9}{'p99 us':>9}{'p99 cpu us':>12}{'median mm':>11}{'max mm':>9}{'> 1 mm':>8}")
     times = {}
-    for name, (angles, ns) in run(rows, targets, warm).items():
+    for name, (angles, wall, cpu) in run(rows, targets, warm).items():
         err = errors(options, targets, angles)
-        print(f"{name:<26}{np.percentile(ns, 50) / 1e3:>9.1f}{np.percentile(ns, 99) / 1e3:>9.1f}"
-              f"{np.median(err):>11.2e}{err.max():>9.3f}{int((err > FAIL_MM).sum()):>8}")
-        times[name] = ns
+        print(f"{name:<22}{np.percentile(wall, 50) / 1e3:>9.1f}{np.percentile(wall, 99) / 1e3:>9.1f}"
+              f"{np.percentile(cpu, 99) / 1e3:>12.1f}{np.median(err):>11.2e}{err.max():>9.3f}"
+              f"{int((err > FAIL_MM).sum()):>8}")
+        times[name] = (wall, cpu)
     return times
 
 
-def ratio(times: dict[str, np.ndarray], peer: str, name: str) -> str:
-    return f"{np.percentile(times[peer], 50) / np.percentile(times[name], 50):.0f}x"
+def ratio(times: dict[str, tuple[np.ndarray, np.ndarray]], peer: str, name: str) -> str:
+    return f"{np.percentile(times[peer][0], 50) / np.percentile(times[name][0], 50):.0f}x"
 
 
 def main() -> None:
@@ -176,10 +178,11 @@ def main() -> None:
     rows = {"tether (closed form)": (tether, seed), "tether, FABRIK path": (fabrik, seed),
             "ikpy (4 solves)": (ikpy, seed)}
     walk = report("per tick, walking (warm start)", options, walking_targets(ticks, phase_s), rows, warm=True)
-    p99 = np.percentile(walk["tether (closed form)"], 99) / 1e3
+    wall, cpu = (np.percentile(t, 99) / 1e3 for t in walk["tether (closed form)"])
     print(f"p50: ikpy / tether = {ratio(walk, 'ikpy (4 solves)', 'tether (closed form)')} (target >= 150x), "
-          f"ikpy / FABRIK path = {ratio(walk, 'ikpy (4 solves)', 'tether, FABRIK path')}; "
-          f"tether p99 {p99:.0f} us = {100 * p99 / TICK_US:.1f} % of a 250 Hz tick (target <= 5 %)")
+          f"ikpy / FABRIK path = {ratio(walk, 'ikpy (4 solves)', 'tether, FABRIK path')}\n"
+          f"tether p99: {100 * cpu / TICK_US:.1f} % of a 250 Hz tick in CPU time, {100 * wall / TICK_US:.1f} % in "
+          f"wall time (target <= 5 % on a quiet host; wall time also counts the host preempting the bench)")
     rows["ikpy, start at 0"] = (ikpy, np.zeros_like(seed))  # as ikpy is usually called
     cold = report("cold, random reachable targets (any angles within the limits)", options,
                   cold_targets(options, count, np.random.default_rng(1)), rows, warm=False)

@@ -16,6 +16,7 @@ into [-pi, pi), where every limit lies.
 from __future__ import annotations
 
 import math
+from math import acos, atan2, copysign, cos, hypot, pi, sin, tau
 from typing import NamedTuple
 
 import numpy as np
@@ -29,14 +30,6 @@ PARALLEL = 1e-9
 SLACK_RAD = 1e-9
 #: A target this close (mm) to the pan axis has no direction: the pan stays where the start had it.
 ON_AXIS_MM = 1e-9
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
-def _clamp(value: float, low: float, high: float) -> float:
-    return low if value < low else high if value > high else value
 
 
 class _Leg(NamedTuple):
@@ -74,9 +67,9 @@ class _Leg(NamedTuple):
         rx, ry, rz, ox, oy, oz, sx, sy, sz, ux, uy, uz, l0, l1, l2, sign, offset, bend_offset = self[:18]
         a = thigh + offset
         b = a + sign * knee + bend_offset
-        reach = l0 + l1 * math.cos(a) + l2 * math.cos(b)
-        lift = l1 * math.sin(a) + l2 * math.sin(b)
-        c, s = reach * math.cos(pan), reach * math.sin(pan)
+        reach = l0 + l1 * cos(a) + l2 * cos(b)
+        lift = l1 * sin(a) + l2 * sin(b)
+        c, s = reach * cos(pan), reach * sin(pan)
         return rx + c * ox + s * sx + lift * ux, ry + c * oy + s * sy + lift * uy, rz + c * oz + s * sz + lift * uz
 
     def solve(self, target: list[float], start: list[float]) -> tuple[float, float, float] | None:
@@ -86,26 +79,26 @@ class _Leg(NamedTuple):
          low0, high0, low1, high1, low2, high2) = self
         dx, dy, dz = target[0] - rx, target[1] - ry, target[2] - rz
         x, y, v = dx * ox + dy * oy + dz * oz, dx * sx + dy * sy + dz * sz, dx * ux + dy * uy + dz * uz
-        radius = math.hypot(x, y)
-        toward = math.atan2(y, x) if radius > ON_AXIS_MM else _clamp(start[0], low0, high0)
-        pans = ((toward, radius), (_wrap(toward + math.pi), -radius))
-        if math.cos(toward - start[0]) < 0.0:
-            pans = pans[::-1]
-        side = math.copysign(1.0, math.sin(knee_sign * start[2] + bend_offset))
+        radius = hypot(x, y)
+        toward = atan2(y, x) if radius > ON_AXIS_MM else min(max(start[0], low0), high0)
+        away = (toward + tau) % tau - pi  # toward + pi, wrapped
+        pans = ((toward, radius), (away, -radius)) if cos(toward - start[0]) >= 0.0 else ((away, -radius),
+                                                                                          (toward, radius))
+        side = copysign(1.0, sin(knee_sign * start[2] + bend_offset))
         for pan, along in pans:
             if not low0 - SLACK_RAD <= pan <= high0 + SLACK_RAD:
                 continue
             u = along - l0
             cos_bend = (u * u + v * v - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
-            if abs(cos_bend) > 1.0 + PARALLEL:
+            if not -1.0 - PARALLEL <= cos_bend <= 1.0 + PARALLEL:
                 continue
-            bend = math.acos(_clamp(cos_bend, -1.0, 1.0))
+            bend = acos(min(max(cos_bend, -1.0), 1.0))
+            aim, across = atan2(v, u), l1 + l2 * cos(bend)
             for sign in (side, -side):
-                thigh = _wrap(math.atan2(v, u) - math.atan2(l2 * math.sin(sign * bend), l1 + l2 * math.cos(bend))
-                              - offset)
-                knee = _wrap(knee_sign * (sign * bend - bend_offset))
+                thigh = (aim - atan2(l2 * sin(sign * bend), across) - offset + pi) % tau - pi
+                knee = (knee_sign * (sign * bend - bend_offset) + pi) % tau - pi
                 if low1 - SLACK_RAD <= thigh <= high1 + SLACK_RAD and low2 - SLACK_RAD <= knee <= high2 + SLACK_RAD:
-                    return _clamp(pan, low0, high0), _clamp(thigh, low1, high1), _clamp(knee, low2, high2)
+                    return (min(max(pan, low0), high0), min(max(thigh, low1), high1), min(max(knee, low2), high2))
         return None
 
 
@@ -150,8 +143,9 @@ class PanPlanar:
         start (clamped to the limits), and its error says how far that is."""
         angles, feet, errors = [], [], []
         for leg, goal, begin in zip(self.legs, target.tolist(), start.tolist(), strict=True):
-            q = leg.solve(goal, begin) or (_clamp(begin[0], leg.low0, leg.high0),
-                                           _clamp(begin[1], leg.low1, leg.high1), _clamp(begin[2], leg.low2, leg.high2))
+            q = leg.solve(goal, begin) or (min(max(begin[0], leg.low0), leg.high0),
+                                           min(max(begin[1], leg.low1), leg.high1),
+                                           min(max(begin[2], leg.low2), leg.high2))
             foot = leg.foot(*q)
             angles.append(q)
             feet.append(foot)

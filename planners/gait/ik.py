@@ -95,9 +95,13 @@ class Solver:
         else:
             pose, iterations = reach(self.chains, target, start, iterations=self.iterations,
                                      tolerance_mm=self.tolerance_mm)
-            pose = refine(self.chains, target, pose.angles)
             angles, foot = pose.angles, pose.joints[:, -1]
             error = _distance(foot, target)
+            short = np.flatnonzero(error > self.tolerance_mm)
+            if short.size:  # the Newton finish, for the chains FABRIK left short
+                finished = refine(self.chains.take(short), target[short], angles[short])
+                angles[short], foot[short] = finished.angles, finished.joints[:, -1]
+                error[short] = _distance(foot[short], target[short])
         if error.max() > self.tolerance_mm:
             missed = np.flatnonzero(error > self.tolerance_mm)
             angles, foot, error = angles.copy(), foot.copy(), error.copy()
