@@ -3,16 +3,17 @@
     .venv/bin/python -m bench.ik [--ticks N] [--targets N] [--smoke]
 
 Two target sets, solved in the same run with the same joint bounds (examples/spider.toml), the solvers taking
-turns on each target so a change of load on the host hits them alike:
+turns every 25 targets so a change of load on the host hits them alike:
 
-- per tick: the feet of the real gait planner walking forward and turning, tick by tick at 250 Hz. Each solver
-  starts from its own previous solution, as a planner would (tether solves the 4 legs in one call; ikpy solves
-  each leg on its own);
+- per tick: the feet of the real gait planner walking forward and turning, tick by tick at 250 Hz, and the time the
+  planner's own solver took for them inside its tick (for the share of the tick budget). Each solver starts from
+  its own previous solution, as a planner would (tether solves the 4 legs in one call; ikpy solves each leg on its
+  own);
 - cold: the feet of uniformly random angles within the joint limits (so every target is reachable), each solved
   from the configured seed.
 
 Solvers: tether as the planner runs it (the closed form, the spider's legs allowing it), tether's general path
-(constrained FABRIK and its Gauss-Newton finish, what a chain without a closed form gets), and ikpy. Accuracy is
+(constrained FABRIK and its Newton finish, what a chain without a closed form gets), and ikpy. Accuracy is
 measured against the closed-form leg (tests/ik_oracle.py): foot error of each solver's angles, and how many targets
 each misses by more than 1 mm. ``--smoke`` runs a tiny size in a few seconds (to catch a broken benchmark).
 """
@@ -36,12 +37,14 @@ from tether.planners.base import Feedback, JobSource, Motion
 from tether.planners.gait import commands as c
 from tether.planners.gait.config import GaitOptions, build_chains, seed_angles
 from tether.planners.gait.fabrik import forward_kinematics
-from tether.planners.gait.ik import Solver
+from tether.planners.gait.ik import Solution, Solver
 from tether.planners.gait.planner import GaitPlanner
 
 DT_S = 0.004
 TICK_US = DT_S * 1e6
 FAIL_MM = 1.0
+#: Targets each solver takes in a row before the next one's turn.
+CHUNK = 25
 #: A solver: (targets of all legs (L, 3), start angles (L, J)) -> angles (L, J).
 Solve = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -84,11 +87,28 @@ def tether_solver(options: GaitOptions, closed_form: bool) -> Solve:
     return lambda target, start: solver.solve(target, start).angles
 
 
-def walking_targets(ticks: int, phase_s: float) -> np.ndarray:
-    """Body-frame foot targets (ticks, 4, 3) of the gait planner standing up, walking forward, then turning."""
+class TimedSolver(Solver):
+    """The planner's own solver, timing each call (wall and CPU, ns) inside the planner's tick."""
+
+    def __init__(self, options: GaitOptions) -> None:
+        super().__init__(build_chains(options), iterations=options.iterations, tolerance_mm=options.tolerance_mm)
+        self.times: list[tuple[int, int]] = []
+
+    def solve(self, target: np.ndarray, start: np.ndarray) -> Solution:
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        solution = super().solve(target, start)
+        self.times.append((time.perf_counter_ns() - t0, time.thread_time_ns() - c0))
+        return solution
+
+
+def walking_targets(ticks: int, phase_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Body-frame foot targets (ticks, 4, 3) of the gait planner standing up, walking forward, then turning, and the
+    time (ticks, 2: wall, CPU in ns) its own solver took for them inside its tick."""
     settings = load_settings(SPIDER)
     axes = axis_spec(settings)
-    planner = GaitPlanner(GaitOptions.model_validate(settings.planner.options), axes)
+    options = GaitOptions.model_validate(settings.planner.options)
+    planner = GaitPlanner(options, axes)
+    planner.ik = timed = TimedSolver(options)
     planner.begin(planner.prepare(JobSource(name="live", text="live = true")), axes.home.copy())
     feedback = Feedback(np.zeros(len(axes.names)), np.zeros(len(axes.names)))
     planner.step(DT_S, Motion.FORWARD, feedback)
@@ -100,12 +120,15 @@ def walking_targets(ticks: int, phase_s: float) -> np.ndarray:
         asyncio.run(handler(command))
         ticks_of_phase = []
         for _ in range(int(phase_s / DT_S)):
+            timed.times.clear()
             planner.step(DT_S, Motion.FORWARD, feedback)
-            ticks_of_phase.append(planner._to_body(planner.feet))
+            (tick_time,) = timed.times  # one solve a tick, all legs
+            ticks_of_phase.append((planner._to_body(planner.feet), tick_time))
         phases.append(ticks_of_phase)
     # Consecutive ticks from the end of the walk and of the turn (the solver warm-starts from the last one).
     half = ticks // 2
-    return np.array(phases[1][-half:] + phases[2][-(ticks - half):])
+    chosen = phases[1][-half:] + phases[2][-(ticks - half):]
+    return np.array([feet for feet, _ in chosen]), np.array([spent for _, spent in chosen])
 
 
 def cold_targets(options: GaitOptions, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -129,18 +152,21 @@ def errors(options: GaitOptions, targets: np.ndarray, angles: np.ndarray) -> np.
 def run(rows: dict[str, tuple[Solve, np.ndarray]], targets: np.ndarray,
         warm: bool) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Each row's angles, wall time and CPU time (ns) per target: its solver from its seed (then, when ``warm``,
-    from its previous solution), the rows taking turns target by target."""
+    from its previous solution). The rows take turns every CHUNK targets: often enough that a change of load on
+    the host hits them alike, seldom enough that each runs with its own code in the caches, as in a planner's loop
+    (solve by solve, ikpy's calls evict tether's and would more than triple its time)."""
     out = {name: (np.empty(targets.shape), np.empty(len(targets)), np.empty(len(targets))) for name in rows}
     starts = {name: seed for name, (_, seed) in rows.items()}
-    for k, target in enumerate(targets):
+    for first in range(0, len(targets), CHUNK):
         for name, (solve, _) in rows.items():
-            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-            angles = solve(target, starts[name])
-            out[name][2][k] = time.thread_time_ns() - c0
-            out[name][1][k] = time.perf_counter_ns() - t0
-            out[name][0][k] = angles
-            if warm:
-                starts[name] = angles
+            for k in range(first, min(first + CHUNK, len(targets))):
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                angles = solve(targets[k], starts[name])
+                out[name][2][k] = time.thread_time_ns() - c0
+                out[name][1][k] = time.perf_counter_ns() - t0
+                out[name][0][k] = angles
+                if warm:
+                    starts[name] = angles
     return out
 
 
@@ -177,12 +203,13 @@ def main() -> None:
                             ikpy_solver(options))
     rows = {"tether (closed form)": (tether, seed), "tether, FABRIK path": (fabrik, seed),
             "ikpy (4 solves)": (ikpy, seed)}
-    walk = report("per tick, walking (warm start)", options, walking_targets(ticks, phase_s), rows, warm=True)
-    wall, cpu = (np.percentile(t, 99) / 1e3 for t in walk["tether (closed form)"])
+    targets, in_planner = walking_targets(ticks, phase_s)
+    walk = report("per tick, walking (warm start)", options, targets, rows, warm=True)
+    wall, cpu = (np.percentile(in_planner[:, i], 99) / 1e3 for i in (0, 1))
     print(f"p50: ikpy / tether = {ratio(walk, 'ikpy (4 solves)', 'tether (closed form)')} (target >= 150x), "
           f"ikpy / FABRIK path = {ratio(walk, 'ikpy (4 solves)', 'tether, FABRIK path')}\n"
-          f"tether p99: {100 * cpu / TICK_US:.1f} % of a 250 Hz tick in CPU time, {100 * wall / TICK_US:.1f} % in "
-          f"wall time (target <= 5 % on a quiet host; wall time also counts the host preempting the bench)")
+          f"inside the planner's tick: p50 {np.percentile(in_planner[:, 0], 50) / 1e3:.1f} us, p99 {wall:.1f} us "
+          f"= {100 * wall / TICK_US:.1f} % of a 250 Hz tick ({100 * cpu / TICK_US:.1f} % in CPU time; target <= 5 %)")
     rows["ikpy, start at 0"] = (ikpy, np.zeros_like(seed))  # as ikpy is usually called
     cold = report("cold, random reachable targets (any angles within the limits)", options,
                   cold_targets(options, count, np.random.default_rng(1)), rows, warm=False)

@@ -249,6 +249,8 @@ def test_any_target_keeps_limits_and_bones(path: str, points: list[tuple[float, 
     np.testing.assert_allclose(solution.foot, solution.joints[:, -1], atol=1e-9)
     np.testing.assert_allclose(solution.error_mm, np.linalg.norm(solution.foot - target, axis=1), atol=1e-9)
     assert np.array_equal(solution.reached, solution.error_mm <= REACHED_MM)
+    # The point it returns is reachable: solving for it again gets there (issue 21: 43 of 60 such missed).
+    assert (FAST if PATHS[path] else GENERAL).solve(solution.foot, SEED).error_mm.max() < REACHED_MM
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e308, -2 * MAX_TARGET_MM])

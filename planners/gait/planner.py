@@ -3,7 +3,8 @@
 Every tick: the body velocity ramps toward its command within the acceleration limits; the gait clock decides
 which feet swing; feet on the ground move with the world beneath the body, swinging feet follow smooth arcs to
 their touch-down points; the body shifts over the next support triangle before a creep lift; the feet are turned
-into servo angles by the constrained FABRIK solver, all legs in one call; static stability is checked.
+into servo angles by the leg solver (`ik`: the closed form where the legs allow it, constrained FABRIK otherwise), all
+legs in one call; static stability is checked.
 
 Jobs and live control: ``load`` takes a gait script (see ``commands``); ``live = true`` in it, or a script that is
 only ``live = true``, puts the robot under live control once its steps are done, and ``walk``, ``move``, ``reach``
