@@ -82,7 +82,8 @@ def _ik(args: argparse.Namespace, out: Console) -> int:
         table.add_row("foot", "", _mm(report.foot))
         out.print(table)
         verdict = "reached" if report.reached else "NOT reached: the closest point the servos allow"
-        out.print(f"{verdict}, error {report.error_mm:.4f} mm after {report.iterations} iterations")
+        fabrik = f" after {report.iterations} FABRIK iterations" if report.iterations else ""
+        out.print(f"{verdict}, error {report.error_mm:.4f} mm{fabrik}")
     return EXIT_OK if report.reached else EXIT_UNREACHED
 
 

@@ -4,13 +4,13 @@ joint limits.
 ``Solver.solve`` runs, for all chains at once:
 
 1. the fast path, where every chain is a pan joint with a planar two-link arm (the spider's legs): the closed
-   form, the exact solution within the limits nearest the start (``closed_form``);
-2. otherwise, FABRIK from the start (the thesis's constrained FABRIK, ``fabrik``) and a damped Gauss-Newton finish
-   within the limits (``refine``);
-3. for every chain still further than ``tolerance_mm`` from its target (out of reach, or a start that left FABRIK
-   stuck against a limit or on the wrong knee branch): FABRIK and the finish again from a grid of starts over the
-   whole joint range, all in one batch, and the best end kept (the start's own result among them). Where several
-   ends are equally close, the one whose angles are nearest the start wins, which keeps the knee's branch.
+   form, the first exact solution within the limits in the order that keeps the start's branch (``closed_form``);
+2. otherwise, FABRIK from the start (the thesis's constrained FABRIK, ``fabrik``) and, for a chain it leaves
+   further than ``tolerance_mm`` from its target, damped Newton steps within the limits (``refine``);
+3. for every chain still further than ``tolerance_mm`` (out of reach, or FABRIK stuck against a limit or on the
+   wrong knee branch): the Newton finish from a grid of starts over the whole joint range, all in one batch, and
+   the best end kept (the first attempt's among them). Where several ends are equally close, the one whose angles
+   are nearest the start wins, which keeps the knee's branch.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ class Solution:
     foot: FloatArray  # (L, 3) mm: where the angles put each chain's end
     error_mm: FloatArray  # (L,) distance from the end to the target
     reached: np.ndarray  # (L,) bool: the end is within REACHED_MM (or the tolerance, if larger) of the target
-    iterations: int  # FABRIK iterations run (0: the closed form answered every chain)
+    iterations: int  # FABRIK iterations of the first attempt (0 on the fast path)
 
     @cached_property
     def joints(self) -> FloatArray:
@@ -115,14 +115,13 @@ class Solver:
                 error: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(angles, foot, error) of the chains at ``rows``: the best of the Newton finish from every grid start and
         of the first attempt (``angles``, ``error``), so a search never makes a chain worse."""
-        count, starts = len(rows), len(self.grid) + 1
-        chains = self.chains.take(np.repeat(rows, starts - 1))
+        count, starts = len(rows), len(self.grid)
+        chains = self.chains.take(np.repeat(rows, starts))
         seeds = chains.lower + np.tile(self.grid, (count, 1)) * (chains.upper - chains.lower)
-        goals = np.repeat(target, starts - 1, axis=0)
+        goals = np.repeat(target, starts, axis=0)
         pose = refine(chains, goals, seeds)
-        tried = np.concatenate([angles[:, None], pose.angles.reshape(count, starts - 1, -1)], axis=1)
-        ends = np.concatenate([error[:, None], _distance(pose.joints[:, -1], goals).reshape(count, starts - 1)],
-                              axis=1)
+        tried = np.concatenate([angles[:, None], pose.angles.reshape(count, starts, -1)], axis=1)
+        ends = np.concatenate([error[:, None], _distance(pose.joints[:, -1], goals).reshape(count, starts)], axis=1)
         far = ((tried - start[:, None]) ** 2).sum(axis=2)
         best = np.argmin(np.where(ends <= ends.min(axis=1, keepdims=True) + TIE_MM, far, np.inf), axis=1)
         picked = tried[np.arange(count), best]
