@@ -93,6 +93,9 @@ bench: $(STAMP)
 # Each benchmark that has a tiny size, at that size: a broken benchmark is caught as it breaks (CI runs this).
 bench-smoke: $(STAMP)
 	$(BIN)/python -m bench.isolation --smoke
+	$(BIN)/python -m bench.ik --smoke
+	$(BIN)/python -m bench.wire --smoke
+	$(BIN)/python -m bench.cli --smoke
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 TYPECHECK := build/typecheck
