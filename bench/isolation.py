@@ -242,6 +242,9 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
                             stdout=subprocess.PIPE)
     try:
         client = await rig.ready()
+        if (await client.call("status"))["state"] == "fault":  # a link fault before the print: counted, cleared
+            await asyncio.sleep(0.5)
+            await client.call("clear")
         program = BENCHY if phase.program == "benchy" else vase
         stress = asyncio.ensure_future(phase.stress(rig))
         await client.call("load", {"path": str(program)}, timeout=120)
