@@ -60,7 +60,7 @@ def test_any_text_parses_or_names_where_it_is_wrong(text: str) -> None:
 
 
 @pytest.mark.parametrize(("text", "column", "message"), [
-    ("G1 X1.2.3", 6, "unexpected '.'"),
+    ("G1 X1.2.3", 8, "unexpected '.'"),  # the second point: "X1.2" is a word
     ("G1 X10 Y2%", 10, "unexpected '%'"),
     ("G1 X1 X2", 7, "X given twice"),
     ("G1 X1 G0", 7, "second command word"),
@@ -68,6 +68,10 @@ def test_any_text_parses_or_names_where_it_is_wrong(text: str) -> None:
     ("N10 G1 X1*99", 11, "bad checksum 99"),
     ("N10 G1 X1*", 11, "checksum is not a number"),
     ("G1 X1 (open comment", 7, "unbalanced parenthesis"),
+    ("G1 X" + "9" * 400, 4, "X 99999999999999999999999… is too large a number"),
+    ("G1 Xnan", 4, "X is not a number: 'NAN'"),
+    ("G1 Y2 X -inf", 7, "X is not a number: '-INF'"),
+    ("G1 X1 (a comment) X2", 19, "X given twice"),  # the comment is blanked, not shortened: columns stay
 ])
 def test_malformed_lines_give_the_column_and_the_reason(text: str, column: int, message: str) -> None:
     with pytest.raises(GcodeError) as caught:
@@ -108,3 +112,47 @@ def test_chunk_boundaries_do_not_split_lines(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(lexer, "CHUNK_BYTES", 3)
     text = b"G1 X10\nG1 Y20\nM400\n"
     assert [t for _, _, t in read_lines(io.BytesIO(text))] == [b"G1 X10", b"G1 Y20", b"M400"]
+
+
+@given(st.lists(st.sampled_from(LETTERS), min_size=2, max_size=12), st.data())
+def test_a_repeated_word_is_reported_where_it_first_repeats(letters: list[str], data: st.DataObject) -> None:
+    words = [f"{letter}{data.draw(numbers)}" for letter in letters]
+    line = "G1 " + " ".join(words)
+    repeats = [i for i, letter in enumerate(letters) if letter in letters[:i]]
+    try:
+        parsed = parse_line(line.encode(), 5)
+    except GcodeError as exc:
+        assert repeats, "a line without a repeated word is read"
+        first = repeats[0]
+        assert exc.column == len("G1 " + " ".join(words[:first])) + 2
+        assert exc.message == f"{letters[first]} given twice"
+    else:
+        assert not repeats and parsed is not None and len(parsed[1]) == len(letters)
+
+
+@given(st.one_of(st.text(alphabet="0123456789", min_size=1, max_size=20),
+                 st.integers(300, 600).flatmap(lambda n: st.text(alphabet="123456789", min_size=n, max_size=n))),
+       st.sampled_from(["", ".", "-"]))
+def test_a_number_is_finite_or_an_error_naming_its_column(digits: str, sign: str) -> None:
+    text = f"G1 Y1 X{sign}{digits}"
+    try:
+        parsed = parse_line(text.encode(), 2)
+    except GcodeError as exc:
+        assert exc.column == 7 and "too large a number" in exc.message
+    else:
+        assert parsed is not None and all(math.isfinite(v) for v in parsed[1].values())
+
+
+def test_a_huge_line_points_at_its_first_repeat_and_quotes_little_of_it() -> None:
+    line = b"G1 " + b"X1 " * 4_200_000  # 12.6 MB, every word a repeat of the first
+    with pytest.raises(GcodeError) as caught:
+        parse_line(line, 9)
+    assert caught.value.column == 7  # the second X, not the last of four million
+    assert len(str(caught.value)) < 200 and len(caught.value.text) <= 82
+    assert caught.value.text.startswith("G1 X1 X1") and caught.value.text.endswith("…")
+
+
+def test_extended_commands_are_named_as_such() -> None:
+    assert parse_line(b"GET_POSITION", 1) == (b"GET_POSITION", {})
+    assert parse_line(b"set_velocity_limit ACCEL=500 ; Klipper\r", 1) == (b"SET_VELOCITY_LIMIT", {})
+    assert parse_line(b"N7 EXCLUDE_OBJECT_START NAME=part_1", 1) == (b"EXCLUDE_OBJECT_START", {})

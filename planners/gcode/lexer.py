@@ -17,15 +17,25 @@ from collections.abc import Iterator
 from typing import BinaryIO
 
 CHUNK_BYTES = 1 << 20
+FIRST_CHUNK_BYTES = 1 << 12
 
 #: A word is a letter and an optional number; anything else that is not whitespace is junk (group 3).
 _TOKEN = re.compile(rb"([A-Z])[ \t]*([-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+))?|(\S)")
 _PAREN = re.compile(rb"\([^)]*\)")
+#: A number float() would take that is not one (NaN, infinity), after a letter.
+_NOT_FINITE = re.compile(rb"[ \t]*[-+]?(?:NAN|INF(?:INITY)?)(?![A-Z0-9_])")
+#: A Klipper extended command (GET_POSITION, SET_VELOCITY_LIMIT ACCEL=500, a macro name): a first word of two or
+#: more letters or underscores, as Klipper tells them from G, M and T words.
+_EXTENDED = re.compile(rb"[ \t]*(?:N[ \t]*[0-9]+[ \t]+)?([A-Z_]{2,}[A-Z0-9_]*)(?=\s|$)")
 #: The command word, after an optional N line number.
 _HEAD = re.compile(rb"[ \t]*(?:N[ \t]*[0-9]+[ \t]*)?([GMT])[ \t]*([0-9]+)")
 _LETTERS = b"ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+#: Words a line can hold without one twice: a command and one of each other letter.
+_MAX_WORDS = 1 + len(_LETTERS)
 #: Commands whose argument is free text (a message or a file name), not words.
 TEXT_COMMANDS = frozenset({b"M117", b"M118", b"M23", b"M28", b"M30", b"M32", b"M928"})
+#: The longest command number (G/M/T) read as one.
+COMMAND_DIGITS = 5
 #: The value of a letter given without a number (``G28 X``): only commands that allow it accept it.
 BARE = math.nan
 
@@ -35,22 +45,47 @@ Command = tuple[bytes, Params] | None
 
 
 class GcodeError(Exception):
-    """A line that cannot be read, with where: line (1-based), column (1-based) and the line's text."""
+    """A line that cannot be read, with where: line (1-based), column (1-based) and the line's text (about
+    ``EXCERPT_CHARS`` of it around the column when the line is longer)."""
 
     def __init__(self, message: str, line: int, column: int, text: bytes) -> None:
         self.message = message
         self.line = line
         self.column = column
-        self.text = text.decode("utf-8", "replace")
+        self.text = excerpt(text, column)
         super().__init__(f"line {line}, column {column}: {message}: {self.text!r}")
+
+
+#: How much of a long line an error shows, around the column it names.
+EXCERPT_CHARS = 80
+#: How much of a word an error message quotes.
+WORD_CHARS = 24
+
+
+def excerpt(text: bytes, column: int) -> str:
+    """The line as text, cut to about ``EXCERPT_CHARS`` around ``column`` (with … where it was cut)."""
+    if len(text) <= EXCERPT_CHARS:
+        return text.decode("utf-8", "replace")
+    start = max(0, min(column - 1 - EXCERPT_CHARS // 2, len(text) - EXCERPT_CHARS))
+    cut = text[start:start + EXCERPT_CHARS].decode("utf-8", "replace")
+    return ("…" if start > 0 else "") + cut + ("…" if start + EXCERPT_CHARS < len(text) else "")
+
+
+def shown(word: bytes) -> str:
+    """A word for a message, cut to ``WORD_CHARS``."""
+    text = word.decode("latin-1")
+    return text if len(text) <= WORD_CHARS else text[:WORD_CHARS - 1] + "…"
 
 
 def read_lines(stream: BinaryIO, *, offset: int = 0, number: int = 1) -> Iterator[tuple[int, int, bytes]]:
     """(line number, byte offset, text without the line ending) of every line from byte ``offset``, which is the
-    start of line ``number``."""
+    start of line ``number``. The chunks grow from ``FIRST_CHUNK_BYTES`` to ``CHUNK_BYTES``, so that reading a
+    few lines again (a loop's body, M808) costs a few kilobytes, not a megabyte."""
     stream.seek(offset)
     rest = b""
-    while chunk := stream.read(CHUNK_BYTES):
+    size = min(FIRST_CHUNK_BYTES, CHUNK_BYTES)
+    while chunk := stream.read(size):
+        size = min(2 * size, CHUNK_BYTES)
         lines = (rest + chunk).split(b"\n")
         rest = lines.pop()
         for text in lines:
@@ -74,24 +109,6 @@ def _checked(code: bytes, text: bytes, number: int, star: int) -> bytes:
     return code[:star]
 
 
-def _slow_words(code: bytes, text: bytes, number: int) -> list[tuple[bytes, bytes]]:
-    found = _TOKEN.findall(code)
-    for _, _, junk in found:
-        if junk:
-            raise GcodeError(f"unexpected {junk.decode('latin-1')!r}", number, code.find(junk) + 1, text)
-    return [(letter, digits) for letter, digits, _ in found]
-
-
-def _number(letter: bytes, digits: bytes, text: bytes, number: int) -> float:
-    if not digits:
-        return BARE
-    try:
-        return float(digits)
-    except ValueError:
-        raise GcodeError(f"{letter.decode()} has a bad number {digits.decode('latin-1')!r}", number,
-                               text.upper().find(letter + digits) + 1, text) from None
-
-
 def _strip(text: bytes, number: int) -> bytes:
     """The code of a line: comments and a verified checksum removed, in upper case."""
     code = text
@@ -99,7 +116,7 @@ def _strip(text: bytes, number: int) -> bytes:
     if semicolon >= 0:
         code = code[:semicolon]
     if b"(" in code or b")" in code:
-        code = _PAREN.sub(b" ", code)
+        code = _PAREN.sub(lambda comment: b" " * len(comment[0]), code)  # blanked: the columns stay the text's
         if b"(" in code or b")" in code:
             bad = max(code.find(b"("), code.find(b")"))
             raise GcodeError("unbalanced parenthesis comment", number, bad + 1, text)
@@ -112,14 +129,15 @@ def _strip(text: bytes, number: int) -> bytes:
 def parse_line(text: bytes, number: int) -> Command:
     """The command on one line, or None for a blank or comment-only line. Raises GcodeError."""
     code = _strip(text, number)
-    parts = code.split()
+    parts = code.split(None, _MAX_WORDS)  # a longer line has a word twice: the slow path finds the first
     if not parts:
         return None
     # Fast path, for nearly every line a slicer writes: a known command word, then words of one letter and a
     # plain number each. The checks after the conversion catch what float() alone would let through (a letter
-    # inside a number, as in X1E5 or XNAN, or an underscore); anything unusual is read again by _parse_words.
+    # inside a number, as in X1E5 or XNAN, an underscore, or digits too many for a float: inf); anything unusual
+    # is read again by _parse_words, which names what is wrong.
     command = _CODES.get(parts[0])
-    if command is not None:
+    if command is not None and len(parts) <= _MAX_WORDS:
         try:
             params = {part[:1]: float(part[1:]) for part in parts[1:]}
         except ValueError:  # a bad number, or a letter without one
@@ -128,33 +146,56 @@ def parse_line(text: bytes, number: int) -> Command:
             keys = b"".join(params)
             if (len(params) == len(parts) - 1 and (not keys or keys.isalpha())
                     and len(code) - len(code.translate(None, _LETTERS)) == len(parts)
-                    and b"G" not in keys and b"M" not in keys and b"N" not in keys and b"_" not in code):
+                    and b"G" not in keys and b"M" not in keys and b"N" not in keys and b"_" not in code
+                    and math.isfinite(sum(params.values()))):
                 return command, params
     return _parse_words(code, text, number)
 
 
 def _parse_words(code: bytes, text: bytes, number: int) -> Command:
+    """The slow path: word by word, stopping at the first thing that is wrong (its column is the error's)."""
     head = _HEAD.match(code)
     if head is not None and head[1] + head[2] in TEXT_COMMANDS:
         return head[1] + head[2], {}
-    pairs = _slow_words(code, text, number)
-    if pairs[0][0] == b"N":
-        pairs = pairs[1:]
-        if not pairs:
-            return None
-    letter, digits = pairs[0]
-    if letter not in b"GMT" or not digits or not digits.isdigit():
-        raise GcodeError(f"a line must start with a G, M or T command, not {(letter + digits).decode()!r}",
-                               number, code.find(letter) + 1, text)
+    extended = _EXTENDED.match(code)
+    if extended is not None:
+        return extended[1], {}  # its arguments (NAME=VALUE) mean nothing here: tether does not run it
+    tokens = _TOKEN.finditer(code)
+    first: re.Match[bytes] | None = next(tokens)
+    if first is not None and first[1] == b"N":  # a line number
+        first = next(tokens, None)
+    if first is None:
+        return None
+    if first[3]:
+        raise GcodeError(f"unexpected {first[3].decode('latin-1')!r}", number, first.start() + 1, text)
+    head_letter, head_digits = first[1], first[2] or b""
+    if head_letter not in b"GMT" or not head_digits.isdigit() or len(head_digits) > COMMAND_DIGITS:
+        raise GcodeError(f"a line must start with a G, M or T command, not {shown(head_letter + head_digits)!r}",
+                         number, first.start() + 1, text)
     params: Params = {}
-    for letter, digits in pairs[1:]:
+    for token in tokens:
+        column = token.start() + 1
+        if token[3]:
+            raise GcodeError(f"unexpected {token[3].decode('latin-1')!r}", number, column, text)
+        letter, digits = token[1], token[2]
+        if digits is None and (word := _NOT_FINITE.match(code, token.end())) is not None:
+            raise GcodeError(f"{letter.decode()} is not a number: {shown(word[0])!r}", number, column, text)
         if letter in b"GMN":
-            raise GcodeError(f"a second command word {(letter + digits).decode()!r} on one line", number,
-                                   code.rfind(letter) + 1, text)
+            raise GcodeError(f"a second command word {shown(letter + (digits or b''))!r} on one line", number,
+                             column, text)
         if letter in params:
-            raise GcodeError(f"{letter.decode()} given twice", number, code.rfind(letter) + 1, text)
-        params[letter] = _number(letter, digits, text, number)
-    return pairs[0][0] + str(int(pairs[0][1])).encode(), params
+            raise GcodeError(f"{letter.decode()} given twice", number, column, text)
+        params[letter] = _number(letter, digits, text, number, column)
+    return head_letter + str(int(head_digits)).encode(), params
+
+
+def _number(letter: bytes, digits: bytes | None, text: bytes, number: int, column: int) -> float:
+    if not digits:
+        return BARE
+    value = float(digits)
+    if not math.isfinite(value):
+        raise GcodeError(f"{letter.decode()} {shown(digits)} is too large a number", number, column, text)
+    return value
 
 
 #: Command words as slicers write them, to their canonical form (``G01`` is ``G1``).
