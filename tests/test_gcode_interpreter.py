@@ -9,7 +9,7 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.shared import GCODE
@@ -27,7 +27,9 @@ def options(**changes: object) -> InterpreterOptions:
 
 def run(text: str, **changes: object) -> tuple[Interpreter, list[Batch]]:
     interpreter = Interpreter(options(**changes), np.zeros(4))
-    batches = list(interpreter.run(read_lines(io.BytesIO(text.encode()))))
+    stream = io.BytesIO(text.encode())
+    batches = list(interpreter.run(read_lines(stream), lambda offset, number: read_lines(stream, offset=offset,
+                                                                                          number=number)))
     return interpreter, batches
 
 
@@ -51,6 +53,69 @@ def test_feed_and_flow_percent_scale_at_plan_time() -> None:
     last = batches[-1]
     assert last.feed_mm_s[-1] == pytest.approx(10.0)  # 20 mm/s at 50 %
     assert last.end[-1, 3] == pytest.approx(2.0)  # 1 mm of E at 200 % flow
+
+
+def test_flow_scales_the_e_steps_in_absolute_e_mode_too() -> None:
+    _, batches = run("M82\nG1 X10 E10 F600\nM221 S50\nG1 X20 E11\n")
+    e = ends(batches)[:, 3]
+    assert e[-1] - e[-2] == pytest.approx(0.5)  # half of the 1 mm step, not half of the coordinate 11
+
+
+flow_programs = st.lists(st.one_of(
+    st.tuples(st.just("M82"), st.just(0.0)), st.tuples(st.just("M83"), st.just(0.0)),
+    st.tuples(st.just("M221"), st.floats(10, 300)), st.tuples(st.just("G92"), st.floats(-50, 50)),
+    st.tuples(st.just("G1"), st.floats(-20, 20))), min_size=1, max_size=25)
+
+
+@given(flow_programs)
+def test_every_e_step_is_the_logical_step_times_the_flow(program: list[tuple[str, float]]) -> None:
+    """Against a plain model of a firmware's E: a logical coordinate that M82 moves to, M83 moves by and G92
+    sets, and a physical extruder that moves by the flow times each logical step."""
+    lines, logical, physical, flow, relative = ["M82"], 0.0, [0.0], 1.0, False
+    for k, (code, value) in enumerate(program):
+        if code in ("M82", "M83"):
+            relative = code == "M83"
+            lines.append(code)
+        elif code == "M221":
+            flow = round(value, 3) / 100.0
+            lines.append(f"M221 S{value:.3f}")
+        elif code == "G92":
+            logical = round(value, 3)
+            lines.append(f"G92 E{value:.3f}")
+        else:
+            target = logical + round(value, 3) if relative else round(value, 3)
+            physical.append(physical[-1] + flow * (target - logical))
+            logical = target
+            lines.append(f"G1 X{k + 1} E{value:.3f}")  # X moves too, so that every G1 makes a segment
+    _, batches = run("\n".join(lines) + "\n")
+    got = [0.0, *(ends(batches)[:, 3] if any(len(b) for b in batches) else [])]
+    np.testing.assert_allclose(got, physical, atol=1e-6)
+
+
+def test_m808_repeats_its_block_the_given_number_of_times() -> None:
+    interpreter, batches = run("G91\nM808 L3\nG1 X1 E1\nM808 L2\nG1 Y1\nM808\nM808\nG1 Z1\n")
+    np.testing.assert_allclose(ends(batches)[-1], [3, 6, 1, 3])  # X and E 3 times, Y 3 x 2, Z once after
+    assert interpreter.stats.moves == 3 + 6 + 1 and not interpreter.stats.unsupported
+    lines = np.concatenate([b.line for b in batches if len(b)])
+    assert lines.tolist() == [3, 5, 5, 3, 5, 5, 3, 5, 5, 8]  # each repeat keeps its file line
+
+
+def test_m808_with_crlf_line_endings_and_at_the_end_of_a_file_without_a_newline() -> None:
+    _, batches = run("G91\r\nM808 L4\r\nG1 X1\r\nM808")
+    assert ends(batches)[-1, 0] == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize(("text", "line", "message"), [
+    ("G1 X1\nM808 L0\nG1 X2\nM808\n", 2, "repeats forever"),
+    ("G1 X1\nM808 L\nG1 X2\nM808\n", 2, "repeats forever"),
+    ("G1 X1\nM808 L2.5\nM808\n", 2, "whole number"),
+    ("G1 X1\nM808\n", 2, "no M808 L<count> started one"),
+    ("M808 L2\n" * 11, 11, "nest at most 10"),
+])
+def test_m808_loops_that_cannot_run_are_refused_naming_the_line(text: str, line: int, message: str) -> None:
+    with pytest.raises(GcodeError) as caught:
+        run(text)
+    assert caught.value.line == line and message in caught.value.message
 
 
 def test_origin_places_the_program_in_the_machine_frame() -> None:
@@ -109,6 +174,13 @@ def test_m201_m203_m204_are_clamped_to_the_machine_maxima() -> None:
     ("G2 X50 Y0 R1\n", 1, "too small"),
     ("G1 X1 F0\n", 1, "F must be a positive number"),
     ("M220 S0\n", 1, "within 1 to 1000"),
+    ("G1 X" + "9" * 400 + "\n", 1, "too large a number"),
+    ("G1 X1" + "0" * 300 + "\n", 1, "beyond the ±1e+09 mm"),
+    ("G91\nG1 X900000000\nG1 X900000000\n", 3, "X would put the nozzle at 1.8e+09 mm"),
+    ("G92 X-1" + "0" * 300 + "\n", 1, "beyond the ±1e+09 mm"),
+    ("G2 X0 Y0 I1" + "0" * 12 + " J0\n", 1, "I 1e+12 mm is beyond"),
+    ("G2 X0 Y0 I100000000 J0\n", 1, "would take 222,"),
+    ("G1 X10 F0.0000001\n", 1, "too slow"),
 ])
 def test_bad_lines_stop_the_program_there(text: str, line: int, message: str) -> None:
     interpreter = Interpreter(options(), np.zeros(4))
@@ -128,12 +200,36 @@ def test_skip_policy_runs_past_bad_lines_and_keeps_them() -> None:
 
 
 def test_unsupported_policies() -> None:
-    interpreter, _ = run("M104 S200\nM104 S210\nM106\n")
-    assert dict(interpreter.stats.unsupported) == {"M104": 2, "M106": 1}
-    interpreter, _ = run("M104 S200\n", unsupported="ignore")
+    interpreter, _ = run("M104 S200\nM104 S210\nM106\nGET_POSITION\n")
+    assert dict(interpreter.stats.unsupported) == {"M104": 2, "M106": 1, "GET_POSITION": 1}
+    interpreter, _ = run("M104 S200\nSET_VELOCITY_LIMIT ACCEL=500\n", unsupported="ignore")
     assert not interpreter.stats.unsupported
     with pytest.raises(GcodeError, match="unsupported command M104"):
         run("M104 S200\n", unsupported="error")
+    with pytest.raises(GcodeError, match=r"GET_POSITION is an extended \(Klipper\) command, which tether does not run"):
+        run("G1 X1\nGET_POSITION\n", unsupported="error")
+
+
+numbers = st.one_of(st.floats(-1e6, 1e6), st.sampled_from([1e9, -1e9, 1e12, 1e300, 1.7e308]),
+                    st.integers(300, 420).map(lambda n: "9" * n))
+
+
+@settings(deadline=None)  # a large arc takes thousands of chords
+@given(st.lists(st.tuples(st.sampled_from(["G1", "G0", "G2", "G3", "G92", "G4", "M204", "M221", "G91", "G20"]),
+                          st.lists(st.tuples(st.sampled_from("XYZEFIJRSP"), numbers), max_size=4)), max_size=8))
+def test_any_numbers_give_finite_segments_or_an_error(program: list[tuple[str, list[tuple[str, object]]]]) -> None:
+    lines = []
+    for code, words in program:
+        unique = dict(words)
+        lines.append(" ".join([code, *(f"{k}{v if isinstance(v, str) else f'{v:.6f}'}" for k, v in unique.items())]))
+    try:
+        _, batches = run("\n".join(lines) + "\n")
+    except GcodeError as exc:
+        assert exc.line >= 1 and exc.column >= 1 and len(str(exc)) < 400
+    else:
+        for batch in batches:
+            assert np.all(np.isfinite(batch.end)) and np.all(np.abs(batch.end) <= 1e9)
+            assert np.all(np.isfinite(batch.feed_mm_s))
 
 
 @given(st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500), st.floats(0, 100)), min_size=1, max_size=30),

@@ -10,6 +10,9 @@ from tether.planners.base import FloatArray
 
 #: How far the end may be off the circle through the start (mm): slicers round coordinates to 3 decimals.
 RADIUS_MISMATCH_MM = 0.05
+#: The most chords one arc may take: a full circle of 20 km radius at 0.01 mm tolerance. Beyond that the numbers
+#: are a mistake, and the points would not fit in memory.
+MAX_ARC_CHORDS = 100_000
 
 
 class ArcError(ValueError):
@@ -68,6 +71,9 @@ def arc_points(start: FloatArray, end: FloatArray, center: tuple[float, float], 
     tol = min(tolerance_mm, radius)
     max_step = 2.0 * math.acos(1.0 - tol / radius) if tol < radius else math.pi / 2
     count = max(1, math.ceil(abs(sweep) / max_step - 1e-9))
+    if count > MAX_ARC_CHORDS:
+        raise ArcError(f"an arc of radius {radius:g} mm would take {count:,} chords within the tolerance: no "
+                       "machine draws one that large")
     fraction = np.arange(1, count + 1, dtype=float) / count
     angle = math.atan2(start[1] - center[1], start[0] - center[0]) + sweep * fraction
     points = np.empty((count, 4))

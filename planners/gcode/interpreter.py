@@ -5,7 +5,8 @@ wait for the moves to finish, an e-stop, a progress mark). Every segment carries
 was made under (the state changes often: slicers set M204 every few moves), so the modal state before any line is
 known: that is what the journal records to resume from.
 
-Units are converted here, at the edge: inches (G20) and mm/min feeds become mm and mm/s.
+Units are converted here, at the edge: inches (G20) and mm/min feeds become mm and mm/s. M808 repeat blocks are
+run here too: the body is read again from its byte offset (``reread``), so a loop costs no memory.
 """
 
 from __future__ import annotations
@@ -37,6 +38,18 @@ EventKind = Literal["dwell", "sync", "estop", "progress"]
 _MOVE_WORDS = frozenset({b"X", b"Y", b"Z", b"E", b"F"})
 _ARC_WORDS = _MOVE_WORDS | {b"I", b"J", b"R"}
 _AXES = b"XYZE"
+#: The largest coordinate, arc offset or radius (mm) a program may name: far beyond any machine, and small enough
+#: that everything computed from it (squares, times) stays a finite float.
+MAX_MM = 1e9
+#: The slowest feed a program may ask for: anything slower is a typo, and would plan a move of years.
+MIN_FEED_MM_S = 0.01
+#: Nested M808 loops, as Marlin allows.
+MAX_LOOP_NESTING = 10
+#: The most times an M808 loop may run its body (Marlin counts in 16 bits).
+MAX_LOOP_COUNT = 65535
+
+#: Reads the program again from a line's byte offset and number (the start of a loop's body).
+Reread = Callable[[int, int], Iterable[tuple[int, int, bytes]]]
 
 
 @dataclass(frozen=True)
@@ -52,16 +65,27 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class Loop:
+    """An M808 loop being run: where its body starts (byte offset, line number) and how many more times it runs."""
+
+    offset: int
+    line: int
+    remaining: int
+
+
+@dataclass(frozen=True)
 class Modal:
     """Everything a G-code program can set that later lines depend on (the position aside)."""
 
     absolute: bool = True  # G90 / G91
     e_relative: bool = False  # M83 / M82
     inches: bool = False  # G20 / G21
-    offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # G92: physical = logical + offset
+    # G92: physical = logical + offset; for E, physical = flow * logical + offset, so that M221 scales E's steps
+    offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     feed_percent: float = 100.0  # M220
     flow_percent: float = 100.0  # M221
     limits: Limits | None = None
+    loops: tuple[Loop, ...] = ()  # M808, innermost last
 
 
 @dataclass(frozen=True)
@@ -134,6 +158,8 @@ class Interpreter:
         self.command_count = 0
         self.last_line = 0
         self._warned: set[str] = set()
+        self._reread: Reread | None = None
+        self._jump: tuple[int, int] | None = None  # where an M808 sends the reading next
         self._reset()
 
     # ----- batches ---------------------------------------------------------------------------------------------
@@ -188,24 +214,32 @@ class Interpreter:
 
     # ----- the loop --------------------------------------------------------------------------------------------
 
-    def run(self, lines: Iterable[tuple[int, int, bytes]]) -> Iterator[Batch]:
-        """Batches as the lines are read. Raises GcodeError at the first bad line when ``on_error`` is stop."""
+    def run(self, lines: Iterable[tuple[int, int, bytes]], reread: Reread | None = None) -> Iterator[Batch]:
+        """Batches as the lines are read. Raises GcodeError at the first bad line when ``on_error`` is stop.
+        ``reread`` reads the program again from a line (M808 loops need it)."""
         self._pending: list[Batch | None] = []
-        for number, offset, text in lines:
-            self.last_line = number
-            try:
-                command = parse_line(text, number)
-                if command is not None:
-                    self._execute(command[0], command[1], number, offset, text)
-            except GcodeError as exc:
-                if self.options.on_error == "stop":
-                    # Everything before the bad line still runs; nothing after it.
-                    self._pending.append(self._flush())
+        self._reread = reread
+        source: Iterable[tuple[int, int, bytes]] | None = lines
+        while source is not None:
+            self._jump = None
+            for number, offset, text in source:
+                self.last_line = number
+                try:
+                    command = parse_line(text, number)
+                    if command is not None:
+                        self._execute(command[0], command[1], number, offset, text)
+                except GcodeError as exc:
+                    if self.options.on_error == "stop":
+                        # Everything before the bad line still runs; nothing after it.
+                        self._pending.append(self._flush())
+                        yield from self._drain()
+                        raise
+                    self.stats.errors.append(exc)
+                if self._pending:
                     yield from self._drain()
-                    raise
-                self.stats.errors.append(exc)
-            if self._pending:
-                yield from self._drain()
+                if self._jump is not None:
+                    break
+            source = None if self._jump is None or reread is None else reread(*self._jump)
         self._pending.append(self._flush())
         yield from self._drain()
 
@@ -242,6 +276,8 @@ class Interpreter:
             self._percent(code, params, number, text)
         elif code in (b"M201", b"M203", b"M204"):
             self._limits(code, params, number, text)
+        elif code == b"M808":
+            self._loop(params, number, offset, text)
         else:
             self._unsupported(code.decode(), number, text)
 
@@ -282,11 +318,25 @@ class Interpreter:
             feed = feed * scale / 60.0
             if not feed > 0.0:  # also catches a bare F (NaN)
                 raise GcodeError("F must be a positive number", number, _column(text, b"F"), text)
+            if feed < MIN_FEED_MM_S:
+                raise GcodeError(f"F{params[b'F']:g} is too slow (at least {MIN_FEED_MM_S * 60 / scale:g} a minute)",
+                                 number, _column(text, b"F"), text)
             self.feed_mm_s = feed
-        if math.isnan(end[0] + end[1] + end[2] + end[3]):  # a letter without a number
+        if not abs(end[0]) + abs(end[1]) + abs(end[2]) + abs(end[3]) <= MAX_MM:  # cheap: each is within
+            self._check_range(end, params, number, text)
+        return end
+
+    def _check_range(self, end: list[float], params: Params, number: int, text: bytes) -> None:
+        """A letter without a number (NaN), or an axis beyond ``MAX_MM``, is an error naming the letter."""
+        if math.isnan(end[0] + end[1] + end[2] + end[3]):
             letter = next(k for k, v in params.items() if math.isnan(v))
             raise GcodeError(f"{letter.decode()} needs a number", number, _column(text, letter), text)
-        return end
+        for axis in range(4):
+            if abs(end[axis]) > MAX_MM:
+                letter = _AXES[axis:axis + 1]
+                raise GcodeError(f"{letter.decode()} would put the {'extruder' if axis == 3 else 'nozzle'} at "
+                                 f"{end[axis]:g} mm, beyond the ±{MAX_MM:g} mm any machine can reach", number,
+                                 _column(text, letter), text)
 
     def _move(self, params: Params, number: int, offset: int, text: bytes) -> None:
         end = self._targets(params, _MOVE_WORDS, number, text)
@@ -309,39 +359,45 @@ class Interpreter:
         has_ij = b"I" in params or b"J" in params
         if has_ij == (b"R" in params):
             raise GcodeError("an arc needs either I/J or R", number, 1, text)
-        scale = MM_PER_INCH if self.modal.inches else 1.0
         start = np.array(self.position)
         end = np.array(self._targets(params, _ARC_WORDS, number, text))
         try:
             if has_ij:
-                ij = (self._word(params, b"I", number, text) * scale, self._word(params, b"J", number, text) * scale)
+                ij = (self._length(params, b"I", number, text) if b"I" in params else 0.0,
+                      self._length(params, b"J", number, text) if b"J" in params else 0.0)
                 center = arc_center((start[0], start[1]), (end[0], end[1]), clockwise, offset=ij)
             else:
-                radius = self._number(params, b"R", number, text) * scale
+                radius = self._length(params, b"R", number, text)
                 center = arc_center((start[0], start[1]), (end[0], end[1]), clockwise, radius=radius)
+            sweep = arc_sweep((start[0], start[1]), (end[0], end[1]), center, clockwise)
+            points = arc_points(start, end, center, sweep, self.options.arc_tolerance_mm)
         except ArcError as exc:
             raise GcodeError(str(exc), number, 1, text) from None
-        sweep = arc_sweep((start[0], start[1]), (end[0], end[1]), center, clockwise)
         radius = math.hypot(start[0] - center[0], start[1] - center[1])
         self.command_count += 1
         self._count_move(arc_length(radius, sweep, end[2] - start[2]), end[3] - start[3])
         feed = self.feed_mm_s * self._frame[5]
-        for point in arc_points(start, end, center, sweep, self.options.arc_tolerance_mm).tolist():
+        for point in points.tolist():
             self._segment(point, feed, number, offset)
 
-    def _word(self, params: Params, letter: bytes, number: int, text: bytes) -> float:
-        return self._number(params, letter, number, text) if letter in params else 0.0
+    def _length(self, params: Params, letter: bytes, number: int, text: bytes) -> float:
+        """A length word (an arc's I, J, R; a G92 value) in mm: a number within ``MAX_MM``."""
+        value = self._number(params, letter, number, text) * (MM_PER_INCH if self.modal.inches else 1.0)
+        if abs(value) > MAX_MM:
+            raise GcodeError(f"{letter.decode()} {value:g} mm is beyond the ±{MAX_MM:g} mm any machine can reach",
+                             number, _column(text, letter), text)
+        return value
 
     def _set_position(self, params: Params, number: int, text: bytes) -> None:
-        """G92: the current physical position now reads as the given logical values."""
-        scale = MM_PER_INCH if self.modal.inches else 1.0
+        """G92: the current physical position now reads as the given logical values (E's through the flow)."""
         origin = (*self.options.origin_mm, 0.0)
+        scale = (1.0, 1.0, 1.0, self.modal.flow_percent / 100.0)
         shift = list(self.modal.offset)
         given = [i for i in range(4) if _AXES[i:i + 1] in params] or list(range(4))
         for i in given:
             letter = _AXES[i:i + 1]
-            logical = self._number(params, letter, number, text) * scale if letter in params else 0.0
-            shift[i] = self.position[i] - origin[i] - logical
+            logical = self._length(params, letter, number, text) if letter in params else 0.0
+            shift[i] = self.position[i] - origin[i] - logical * scale[i]
         self._set_modal(replace(self.modal, offset=(shift[0], shift[1], shift[2], shift[3])))
 
     def _home(self, params: Params, number: int, offset: int, text: bytes) -> None:
@@ -374,7 +430,12 @@ class Interpreter:
         if code == b"M220":
             self._set_modal(replace(self.modal, feed_percent=percent))
         else:
-            self._set_modal(replace(self.modal, flow_percent=percent))
+            # E's offset moves with the flow so that the logical E in force now stays where it is: flow scales the
+            # steps from here on (as a firmware's M221 does), never the absolute coordinate of M82.
+            x, y, z, e_offset = self.modal.offset
+            logical = (self.position[3] - e_offset) / (self.modal.flow_percent / 100.0)
+            e_offset = self.position[3] - logical * percent / 100.0
+            self._set_modal(replace(self.modal, flow_percent=percent, offset=(x, y, z, e_offset)))
 
     def _limits(self, code: bytes, params: Params, number: int, text: bytes) -> None:
         """M201 (axis accelerations), M203 (axis speeds, mm/s), M204 (P print, R retract, T travel, S = P and T):
@@ -413,15 +474,47 @@ class Interpreter:
                           retract_accel_mm_s2=retract)
         self._set_modal(replace(self.modal, limits=new))
 
+    def _loop(self, params: Params, number: int, offset: int, text: bytes) -> None:
+        """M808 L<count> starts a block that runs ``count`` times in all; M808 alone ends it (Marlin's repeat
+        markers). The loops in progress are modal state, so the journal resumes inside one."""
+        loops = self.modal.loops
+        if b"L" in params:
+            count = params[b"L"]
+            if count is BARE or math.isnan(count) or count == 0:
+                raise GcodeError("M808 L0 repeats forever; tether runs only loops of a given count", number,
+                                 _column(text, b"L"), text)
+            if count != int(count) or not 1 <= count <= MAX_LOOP_COUNT:
+                raise GcodeError(f"M808 L must be a whole number of times from 1 to {MAX_LOOP_COUNT}", number,
+                                 _column(text, b"L"), text)
+            if len(loops) >= MAX_LOOP_NESTING:
+                raise GcodeError(f"M808 loops nest at most {MAX_LOOP_NESTING} deep", number, 1, text)
+            body = Loop(offset + len(text) + 1, number + 1, int(count) - 1)
+            self._set_modal(replace(self.modal, loops=(*loops, body)))
+            return
+        if not loops:
+            raise GcodeError("M808 ends a loop, but no M808 L<count> started one", number, 1, text)
+        inner = loops[-1]
+        if inner.remaining == 0:
+            self._set_modal(replace(self.modal, loops=loops[:-1]))
+        elif self._reread is None:
+            raise GcodeError("M808 loops need the program as a file that can be read again", number, 1, text)
+        else:
+            self._set_modal(replace(self.modal, loops=(*loops[:-1], replace(inner, remaining=inner.remaining - 1))))
+            self._jump = (inner.offset, inner.line)
+
     def _unsupported(self, code: str, number: int, text: bytes) -> None:
         policy = self.options.unsupported
+        extended = not code[:1].isalpha() or not code[1:].isdigit()
+        what = (f"{code} is an extended (Klipper) command, which tether does not run" if extended
+                else f"unsupported command {code}")
         if policy == "error":
-            raise GcodeError(f"unsupported command {code}", number, 1, text)
+            raise GcodeError(what, number, 1, text)
         if policy == "warn":
             self.stats.unsupported[code] += 1
             if code not in self._warned:
                 self._warned.add(code)
-                log.warning("line %d: %s is not supported; ignoring it (reported once per code)", number, code)
+                log.warning("line %d: %s; ignoring it (reported once per code)", number,
+                            what if extended else f"{code} is not supported")
 
 
 _SIMPLE_MODES: dict[bytes, Callable[[Modal], Modal]] = {

@@ -13,12 +13,14 @@ trajectory, as the daemon would send them.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+import numpy.typing as npt
 
 from tether.planners.base import FloatArray
 from tether.planners.gcode.cables import CableGeometry
@@ -32,6 +34,14 @@ from tether.planners.gcode.tension import TensionCheck
 LISTED_PER_KIND = 200
 #: Trajectory samples processed at once.
 SAMPLE_BLOCK = 4096
+#: A program planned to run longer than this is refused (a feed or a dwell far too slow, most likely); its
+#: trajectory is not sampled past it, so the preflight itself stays bounded.
+MAX_DURATION_S = 31 * 24 * 3600.0
+
+
+def _xyz(point: FloatArray) -> str:
+    """A point for a message: mm to the micrometre, no numpy reprs, no 300-digit numbers."""
+    return "(" + ", ".join(f"{float(v):.10g}" for v in point) + ")"
 
 
 @dataclass(frozen=True)
@@ -97,27 +107,28 @@ class Preflight:
         self.report.segments += len(seg)
         ends = seg.start[:, :3] + seg.delta[:, :3]
         lines = seg.line.astype(int)
-        self._workspace(ends, lines)
-        self._cable_ranges(seg, lines)
+        inside = self._workspace(ends, lines)
+        self._cable_ranges(seg, lines, inside)
         if self.tension is not None:
-            for i in self.tension.infeasible(ends):
-                x, y, z = ends[i]
-                self.report.add("tension", int(lines[i]), f"the cables cannot hold the effector at ({x:.1f}, {y:.1f}, "
-                                f"{z:.1f}) mm with tensions within [{self.options.tension_min_n:g}, "
+            # Points outside the build volume are refused already; the equilibrium is solved for the others.
+            for i in inside[self.tension.infeasible(ends[inside])]:
+                self.report.add("tension", int(lines[i]), f"the cables cannot hold the effector at {_xyz(ends[i])} mm "
+                                f"with tensions within [{self.options.tension_min_n:g}, "
                                 f"{self.options.tension_max_n:g}] N")
-        self._sample(seg, profile)
+        self._sample(seg, profile, lines)
         self._lo = np.minimum(self._lo, ends.min(axis=0, initial=np.inf))
         self._hi = np.maximum(self._hi, ends.max(axis=0, initial=-np.inf))
 
-    def _workspace(self, ends: FloatArray, lines: FloatArray) -> None:
+    def _workspace(self, ends: FloatArray, lines: FloatArray) -> npt.NDArray[np.intp]:
+        """Reports the points outside the build volume; returns the indices of those inside."""
         lo, hi = np.array(self.options.build_volume.min_mm), np.array(self.options.build_volume.max_mm)
-        outside = np.flatnonzero(np.any((ends < lo - 1e-9) | (ends > hi + 1e-9), axis=1))
-        for i in outside:
-            x, y, z = ends[i]
-            self.report.add("workspace", int(lines[i]), f"({x:.3f}, {y:.3f}, {z:.3f}) mm is outside the build volume "
-                            f"{tuple(lo)}..{tuple(hi)}")
+        out = np.any((ends < lo - 1e-9) | (ends > hi + 1e-9), axis=1)
+        for i in np.flatnonzero(out):
+            self.report.add("workspace", int(lines[i]), f"{_xyz(ends[i])} mm is outside the build volume "
+                            f"{_xyz(lo)}..{_xyz(hi)} mm")
+        return np.flatnonzero(~out)
 
-    def _cable_ranges(self, seg: Segments, lines: FloatArray) -> None:
+    def _cable_ranges(self, seg: Segments, lines: FloatArray, inside: npt.NDArray[np.intp]) -> None:
         start, delta = seg.start[:, :3], seg.delta[:, :3]
         reach = self.geometry.reach
         # Nearest point of each segment to each anchor: the fraction along the segment, clipped to [0, 1].
@@ -132,30 +143,46 @@ class Preflight:
         self._min = np.minimum(self._min, shortest.min(axis=0, initial=np.inf))
         self._max = np.maximum(self._max, longest.max(axis=0, initial=-np.inf))
         bad = (shortest < self.low - 1e-9) | (longest > self.high + 1e-9)
+        bad[np.setdiff1d(np.arange(len(bad)), inside)] = False  # a segment that leaves the volume is refused already
         for k, c in zip(*np.nonzero(bad), strict=True):
             name = self.options.cables[c]
             value = shortest[k, c] if shortest[k, c] < self.low[c] else longest[k, c]
-            self.report.add("cable_range", int(lines[k]), f"{name} would be {value:.1f} mm long, outside its range "
+            self.report.add("cable_range", int(lines[k]), f"{name} would be {value:.6g} mm long, outside its range "
                             f"[{self.low[c]:g}, {self.high[c]:g}] mm")
 
-    def _sample(self, seg: Segments, profile: Profile) -> None:
+    def _sample(self, seg: Segments, profile: Profile, lines: FloatArray) -> None:
         end = self._t + float(profile.t0[-1] + profile.duration[-1]) if len(seg) else self._t
-        times = np.arange(self._next_sample, end, self.dt)
-        if len(times):
+        if end > MAX_DURATION_S >= self._t:
+            over = int(np.searchsorted(self._t + profile.t0 + profile.duration, MAX_DURATION_S))
+            self.report.add("duration", int(lines[over]), f"the program would run longer than "
+                            f"{MAX_DURATION_S / 86400:g} days (a feed, an acceleration or a dwell far too slow?); it "
+                            "is not sampled past that")
+        # Past a point outside the build volume the statistics mean nothing (and absurd numbers would make
+        # sampling them slow): the program is refused for that point anyway.
+        stop = min(end, MAX_DURATION_S) if not self.report.violation_counts["workspace"] else self._next_sample
+        if self._next_sample < stop:
             with np.errstate(invalid="ignore", divide="ignore"):
                 unit = np.where(seg.length[:, None] > 0, seg.delta / seg.length[:, None], 0.0)[:, :3]
-            # In blocks that fit the cache: the temporaries are (block, cables) arrays.
-            for lo in range(0, len(times), SAMPLE_BLOCK):
-                local = times[lo:lo + SAMPLE_BLOCK] - self._t
-                index = np.clip(np.searchsorted(profile.t0, local, side="right") - 1, 0, len(seg) - 1)
-                s, v, _ = distance_at(profile, index, local - profile.t0[index])
-                direction = unit[index]
-                points = seg.start[index, :3] + direction * s[:, None]
-                lengths = self.geometry.lengths(points)
-                rates = self.geometry.rates(points, direction * v[:, None], lengths)
-                self._min = np.minimum(self._min, lengths.min(axis=0))
-                self._max = np.maximum(self._max, lengths.max(axis=0))
-                self._peak = np.maximum(self._peak, np.abs(rates).max(axis=0))
+        # In blocks that fit the cache: the temporaries are (block, cables) arrays.
+        while self._next_sample < stop:
+            here = int(np.clip(np.searchsorted(profile.t0, self._next_sample - self._t, side="right") - 1, 0,
+                               len(seg) - 1))
+            if seg.dwell_s[here] > 0.0:  # nothing moves in a dwell: on to the first sample after it
+                after = self._t + float(profile.t0[here] + profile.duration[here])
+                self._next_sample += max(math.ceil((after - self._next_sample) / self.dt), 1) * self.dt
+                continue
+            times = self._next_sample + self.dt * np.arange(SAMPLE_BLOCK)
+            times = times[times < stop]
+            local = times - self._t
+            index = np.clip(np.searchsorted(profile.t0, local, side="right") - 1, 0, len(seg) - 1)
+            s, v, _ = distance_at(profile, index, local - profile.t0[index])
+            direction = unit[index]
+            points = seg.start[index, :3] + direction * s[:, None]
+            lengths = self.geometry.lengths(points)
+            rates = self.geometry.rates(points, direction * v[:, None], lengths)
+            self._min = np.minimum(self._min, lengths.min(axis=0))
+            self._max = np.maximum(self._max, lengths.max(axis=0))
+            self._peak = np.maximum(self._peak, np.abs(rates).max(axis=0))
             self._next_sample = float(times[-1]) + self.dt
         self._t = end
 
@@ -168,8 +195,9 @@ class Preflight:
         r.notes = [{"line": line, "message": message} for line, message in stats.notes]
         for error in stats.errors:
             r.add("gcode", error.line, f"column {error.column}: {error.message}: {error.text}")
-        r.cables = {name: {"min_mm": float(self._min[i]), "max_mm": float(self._max[i]),
-                           "peak_speed_mm_s": float(self._peak[i])} for i, name in enumerate(self.options.cables)}
+        if np.all(np.isfinite(self._min)):  # nothing sampled (an empty program): no statistics
+            r.cables = {name: {"min_mm": float(self._min[i]), "max_mm": float(self._max[i]),
+                               "peak_speed_mm_s": float(self._peak[i])} for i, name in enumerate(self.options.cables)}
         if np.all(np.isfinite(self._lo)):
             r.extent_mm = {"min": self._lo.tolist(), "max": self._hi.tolist()}
         return r

@@ -40,6 +40,7 @@ class ProgramReader:
         self.interpreter = Interpreter(options.interpreter(), np.array(start.position), start.modal,
                                        start.feed_mm_s, ProgramStats(), batch_segments)
         self.builder = SegmentBuilder(options.machine_limits(), keep_modals)
+        self._stream = stream
         self._lines = read_lines(stream, offset=start.offset, number=start.line)
 
     @property
@@ -47,8 +48,12 @@ class ProgramReader:
         return self.interpreter.stats
 
     def __iter__(self) -> Iterator[tuple[Segments, list[Mark]]]:
-        for batch in self.interpreter.run(self._lines):
+        for batch in self.interpreter.run(self._lines, self._reread):
             yield self.builder.build(batch)
+
+
+    def _reread(self, offset: int, number: int) -> Iterator[tuple[int, int, bytes]]:
+        return read_lines(self._stream, offset=offset, number=number)
 
 
 def start_point(options: GcodeOptions, position: FloatArray | None = None) -> ResumePoint:
