@@ -58,3 +58,41 @@ def test_plan_text_output_and_usage_errors(tmp_path: Path, capsys: pytest.Captur
     assert "no such file" in capsys.readouterr().err
     assert main(["plan", str(program), "--config", str(EXAMPLES / "spider.toml")]) == 2
     assert "not gcode" in capsys.readouterr().err
+
+
+def test_bad_numbers_and_extended_commands_are_reported_not_tracebacks(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    program = tmp_path / "odd.gcode"
+    program.write_text("G1 Z10 F3000\nGET_POSITION\nG1 X" + "9" * 400 + "\n")
+    code, report = plan_json(capsys, program)
+    assert code == 1
+    assert report["unsupported"] == {"GET_POSITION": 1}
+    (violation,) = report["violations"]  # type: ignore[misc]
+    assert violation["line"] == 3 and violation["kind"] == "gcode"
+    assert violation["message"].startswith("column 4: X 99999999999999999999999… is too large a number: G1 X999")
+    assert len(violation["message"]) < 200
+
+
+def test_messages_print_plain_numbers(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    program = tmp_path / "far.gcode"
+    program.write_text("G1 Z10 F3000\nG1 X2000\n")
+    code, report = plan_json(capsys, program)
+    assert code == 1
+    text = json.dumps(report)
+    assert "np." not in text and "float64" not in text
+    workspace = next(v for v in report["violations"] if v["kind"] == "workspace")  # type: ignore[union-attr]
+    assert workspace["message"] == ("(1875, 0, 310) mm is outside the build volume (-700, -700, 300)..(700, 700, "
+                                    "3200) mm")
+
+
+def test_plan_runs_m808_loops(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    body = "G1 X130 Y100 E1 F3000\nG1 X120 Y100 E1\n"
+    program = tmp_path / "loop.gcode"
+    program.write_text(f"M83\nG1 Z10 F3000\nG1 X120 Y100\nM808 L7\n{body}M808\n")
+    once = tmp_path / "once.gcode"
+    once.write_text(f"M83\nG1 Z10 F3000\nG1 X120 Y100\n{body}")
+    code, looped = plan_json(capsys, program)
+    assert code == 0 and looped["unsupported"] == {} and looped["violations"] == []
+    _, single = plan_json(capsys, once)
+    assert looped["moves"] == 2 + 7 * 2 and single["moves"] == 2 + 2
+    assert looped["extrude_length_mm"] == pytest.approx(7 * single["extrude_length_mm"])  # type: ignore[operator]

@@ -127,7 +127,8 @@ def test_kill_restart_resume_covers_the_path_once(tetherd: StartDaemon, tmp_path
             assert st["state"] == "ready" and st["interrupted"] and "spiral.gcode" in st["interrupted"]
             await client.call("resume", {"from_journal": True})
         runs.append([])
-        await record_until_killed(daemon, rng.uniform(1.0, 2.0) if kill else None, runs[-1])
+        # Killed once it is back on the path (about a second's travel from home) and has printed some more.
+        await record_until_killed(daemon, rng.uniform(1.5, 2.5) if kill else None, runs[-1])
 
     asyncio.run(first(tetherd(config_text=config)))
     asyncio.run(again(tetherd(config_text=config), kill=True))

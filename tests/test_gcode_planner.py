@@ -186,6 +186,8 @@ def test_m112_in_the_program_is_an_estop_naming_its_line() -> None:
     ("G1 X0 Y0 Z1\nG1 X2000\n", 2, "outside the build volume"),
     ("G1 X0 Y0 Z1\nG1 X1 Y1 W3\n", 2, "unknown axis word 'W'"),
     ("G1 X10\nG1 X20 F-5\n", 2, "F must be a positive number"),
+    ("G1 Z10\nG1 X" + "9" * 400 + "\n", 2, "column 4: X 99999999999999999999999… is too large a number"),
+    ("G1 Z10\nG1 Xnan\n", 2, "column 4: X is not a number: 'NAN'"),
 ])
 def test_bad_programs_are_refused_at_load_naming_the_line(program: str, line: int, words: str) -> None:
     driver = new_driver()
@@ -193,6 +195,13 @@ def test_bad_programs_are_refused_at_load_naming_the_line(program: str, line: in
         driver.load(program)
     assert caught.value.line == line and words in str(caught.value)
     assert driver.machine.state.state is State.IDLE  # nothing was loaded; the machine is as it was
+
+
+def test_a_program_that_moves_nothing_is_refused_at_load() -> None:
+    driver = new_driver()
+    with pytest.raises(JobError, match="the program moves nothing"):
+        driver.load("; heat up only\nM104 S200\nM109 S200\n")
+    assert driver.machine.state.state is State.IDLE  # it used to load, then fault at the first tick
 
 
 def test_points_the_cables_cannot_hold_are_refused_or_reported() -> None:

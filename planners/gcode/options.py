@@ -81,6 +81,10 @@ class GcodeOptions(_Model):
     trim_speed_mm_s: float = Field(2.0, gt=0.0, description="how fast a trim is applied", json_schema_extra=LIVE)
     trim_accel_mm_s2: float = Field(20.0, gt=0.0, json_schema_extra=LIVE)
     max_speed_factor: float = Field(3.0, ge=1.0, le=10.0, json_schema_extra=LIVE)
+    reverse_retract_mm: float = Field(1.0, ge=0.0, le=20.0, description="filament retracted once while "
+                                      "reversing, and primed again before extruding")
+    resume_clearance_mm: float = Field(10.0, ge=0.0, description="height above the highest point printed at which "
+                                       "a resume from the journal travels over the part")
     lookahead_segments: int = Field(1024, ge=16, le=1 << 20, description="planning window (bounds memory)")
     journal_interval_s: float = Field(0.2, gt=0.0, le=60.0, description="how often progress is made durable",
                                       json_schema_extra=LIVE)

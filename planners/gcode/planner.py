@@ -3,14 +3,16 @@
 ``prepare`` (worker thread) hashes the file and runs the whole preflight, refusing a program with errors, points
 outside the build volume or a cable's range, or (by default) points the cables cannot hold. ``begin`` opens the
 file again and ``pump`` (between ticks) reads and plans ahead of the cursor; ``step`` follows the plan, maps the
-effector to cable lengths, adds the live trims and returns the setpoints. Memory: the planning window is bounded;
-the executed path is kept for reverse (about 100 bytes a segment).
+effector to cable lengths, adds the live trims, maps the path's E onto the extruder (``extruder.py``) and returns
+the setpoints. A resume from the journal first travels back onto the path (``approach.py``). Memory: the
+planning window is bounded; the executed path is kept for reverse (about 100 bytes a segment).
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import itertools
 import logging
 import math
 import time
@@ -34,7 +36,9 @@ from tether.planners.base import (
     PlannerMethod,
     StepResult,
 )
-from tether.planners.gcode.interpreter import Limits, Modal
+from tether.planners.gcode.approach import approach_points, approach_store
+from tether.planners.gcode.extruder import ExtruderMap
+from tether.planners.gcode.interpreter import Limits, Loop, Modal
 from tether.planners.gcode.lexer import GcodeError
 from tether.planners.gcode.options import GcodeOptions, check_axes
 from tether.planners.gcode.preflight import CableRange, Report, preflight
@@ -53,6 +57,15 @@ PREPARE_SAMPLE_HZ = 50.0
 RUNTIME_BATCH_SEGMENTS = 64
 #: Share of each axis' limits used to bring the axes back onto the path after a fault or before a resume.
 APPROACH_SHARE = 0.1
+#: Share of the effector's limits for the way back onto the path after a restart (up, over, down).
+TRAVEL_SHARE = 0.25
+#: Share of the extruder's limits for the retract while reversing and the prime after it.
+RETRACT_SHARE = 0.25
+#: A difference (mm) between where the axes are and the path's setpoints small enough to take in one tick (the
+#: rounding of home_mm, forward kinematics): no join for it.
+JOIN_EPS_MM = 1e-3
+#: Spacing (mm) of the points at which the way back onto the path is checked against the cables' limits.
+APPROACH_CHECK_MM = 10.0
 
 
 @dataclass(frozen=True)
@@ -111,6 +124,7 @@ def modal_from_dict(data: dict[str, Any]) -> Modal:
         speed, accel = limits["max_speed_mm_s"], limits["max_accel_mm_s2"]
         lim = Limits((speed[0], speed[1], speed[2], speed[3]), (accel[0], accel[1], accel[2], accel[3]),
                      limits["print_accel_mm_s2"], limits["travel_accel_mm_s2"], limits["retract_accel_mm_s2"])
+    fields["loops"] = tuple(Loop(**loop) for loop in fields.get("loops", ()))
     return Modal(**fields, limits=lim)
 
 
@@ -132,9 +146,12 @@ class GcodePlanner(Planner):
         self._runner = Runner(self._store, options.lookahead_segments)
         self._trims = OffsetRamp(len(options.cables))
         self._approach = OffsetRamp(len(axes.names))
+        self._extruding = ExtruderMap(options.reverse_retract_mm)
+        self._travel: Runner | None = None  # the way back onto the path, while a resume is on it
         self._speed = 1.0
         self._slicer_percent: float | None = None
         self._done_before_mm = 0.0  # path driven before the point this run started from (a resume)
+        self._top_z_mm: float | None = None  # the highest point extruded at so far (the part's top)
         self._tension = TensionCheck(self._geometry, options.tension()) if options.tension_check != "off" else None
         self._point = np.array([*options.home_mm, 0.0])  # x, y, z, e of the last step, for the `print` topic
 
@@ -168,6 +185,8 @@ class GcodePlanner(Planner):
             report = self.plan_report(stream, PREPARE_SAMPLE_HZ)
         refused = [v for v in report.violations
                    if v["kind"] != "tension" or self._opts.tension_check == "refuse"]
+        if not refused and report.segments == 0:
+            raise JobError(f"{source.name}: the program moves nothing (no G0/G1/G2/G3/G28 move, no dwell)")
         if refused:
             first = refused[0]
             counts = ", ".join(f"{n} {kind}" for kind, n in report.violation_counts.items())
@@ -181,27 +200,43 @@ class GcodePlanner(Planner):
     # ----- running ---------------------------------------------------------------------------------------------
 
     def _effector(self, position: FloatArray) -> FloatArray:
-        """x, y, z, e of the effector from the axes' setpoints (forward kinematics from home)."""
-        xyz = self._geometry.position_of(position[self._cables], np.array(self._opts.home_mm))
-        e = float(position[self._extruder]) if self._extruder is not None else 0.0
-        return np.array([*xyz, e])
+        """x, y, z of the effector from the axes' setpoints (forward kinematics from home, the trims taken off)."""
+        xyz: FloatArray = self._geometry.position_of(position[self._cables] - self._trims.value,
+                                                     np.array(self._opts.home_mm))
+        return xyz
+
+    def _axis_e(self, position: FloatArray) -> float:
+        return float(position[self._extruder]) if self._extruder is not None else 0.0
 
     def _open(self, job: GcodeJob, start: ResumePoint) -> None:
+        """Make ``job`` current from ``start``. Live overrides (speed factor, trims) belong to one job: each job
+        starts without them."""
         self._close()
         self._job = job
         self._stream = job.open()
         self._reader = ProgramReader(self._stream, self._opts, start, RUNTIME_BATCH_SEGMENTS, keep_modals=True)
         self._batches = iter(self._reader)
+        self._reset_overrides()
         self._store = PathStore()
         self._runner = Runner(self._store, self._opts.lookahead_segments)
-        self._runner.speed_factor = self._speed
+        self._extruding = ExtruderMap(self._opts.reverse_retract_mm)
+        self._travel = None
         self._slicer_percent = None
         self._done_before_mm = 0.0
+        self._top_z_mm = None
+
+    def _reset_overrides(self) -> None:
+        self._speed = 1.0
+        self._runner.speed_factor = 1.0
+        self._trims = OffsetRamp(len(self._opts.cables))
 
     def begin(self, job: Job, position: FloatArray) -> None:
         assert isinstance(job, GcodeJob)
-        self._open(job, start_point(self._opts, self._effector(position)))
+        self._open(job, start_point(self._opts, np.array([*self._effector(position), self._axis_e(position)])))
         self._read(time.perf_counter() + 0.5)
+        # The cables may still hold the last job's trims: the joint-space join takes them off before moving on.
+        self._place_extruder(position, None)
+        self._join(position)
 
     def restore(self, job: Job, position: FloatArray, record: dict[str, Any]) -> None:
         assert isinstance(job, GcodeJob)
@@ -220,7 +255,54 @@ class GcodePlanner(Planner):
         self._read(time.perf_counter() + 2.0)
         self._skip(float(at["done_mm"]))
         self._done_before_mm = max(float(record.get("path_done_mm", 0.0)) - float(at["done_mm"]), 0.0)
-        self._join(position)
+        top = record.get("top_z_mm")
+        self._top_z_mm = float(top) if top is not None else None
+        extruder = record.get("extruder") or {}
+        retracted = -float(extruder.get("retracted_mm", 0.0))
+        self._extruding.retract.value = self._extruding.retract.target = np.array([retracted])
+        front = (float(extruder["front_mm"]), float(extruder["front_e_mm"])) if "front_mm" in extruder else None
+        self._place_extruder(position, front)
+        self._start_travel(position)
+
+    def _place_extruder(self, position: FloatArray, front: tuple[float, float] | None) -> None:
+        """E is taken where the extruder axis is (as G92 would): it is never driven to the path's number."""
+        if self._store.count == 0:
+            return
+        self._extruding.place(self._axis_e(position), self._done_mm(), float(self._runner.point()[3]), front)
+
+    def _start_travel(self, position: FloatArray) -> None:
+        """Head back onto the path from ``position``: up, over and down (``approach.py``), checked first."""
+        here, target = self._effector(position), self._runner.point()
+        volume = self._opts.build_volume
+        top = self._top_z_mm if self._top_z_mm is not None else -math.inf
+        points = approach_points(here, target, top, self._opts.resume_clearance_mm, volume.max_mm[2])
+        self._check_approach(points)
+        self._travel = None
+        if len(points) >= 2:
+            store = approach_store(points, self._opts.max_speed_mm_s * TRAVEL_SHARE,
+                                   self._opts.max_accel_mm_s2 * TRAVEL_SHARE)
+            self._travel = Runner(store, len(points))
+        self._join(position, here)
+
+    def _check_approach(self, points: FloatArray) -> None:
+        """Refuse a way back onto the path on which a cable would leave its range or the cables could not hold
+        the effector (checked every ``APPROACH_CHECK_MM``)."""
+        samples = [points[:1]]
+        for a, b in itertools.pairwise(points):
+            count = max(1, math.ceil(float(np.linalg.norm(b - a)) / APPROACH_CHECK_MM))
+            samples.append(a + np.outer(np.arange(1, count + 1) / count, b - a))
+        along = np.vstack(samples)
+        lengths = self._geometry.lengths(along) + self._trims.value
+        low, high = self.axes.min_pos[self._cables], self.axes.max_pos[self._cables]
+        bad = [int(i) for i in np.flatnonzero(np.any((lengths < low) | (lengths > high), axis=1))]
+        why = "a cable would leave its range"
+        if not bad and self._tension is not None:
+            bad, why = [int(i) for i in self._tension.infeasible(along)], "the cables cannot hold the effector"
+        if bad:
+            where = ", ".join(f"{float(v):.1f}" for v in along[bad[0]])
+            corners = " -> ".join("(" + ", ".join(f"{float(v):.1f}" for v in p) + ")" for p in points)
+            raise JobError(f"the way back onto the path ({corners} mm: up, over, down) passes ({where}) mm, where "
+                           f"{why}; move the effector closer and resume again")
 
     def _skip(self, done_mm: float) -> None:
         """Move the cursor ``done_mm`` along the path from its start without driving it (the part of the
@@ -237,18 +319,28 @@ class GcodePlanner(Planner):
                 cursor.index, cursor.s_mm = store.count - 1, length
                 return
 
-    def _join(self, position: FloatArray) -> None:
-        """The axes are at ``position``, off the path: bring them onto it in joint space before moving on."""
-        nominal = self._setpoint(self._runner.point())
-        self._approach.value = position - nominal
+    def _join(self, position: FloatArray, xyz: FloatArray | None = None) -> None:
+        """The axes are at ``position``, off the path: bring them in joint space onto the setpoints of the nozzle
+        at ``xyz`` (default: the cursor), the extruder where it is, before moving on."""
+        if self._store.count == 0:
+            return
+        point = self._runner.point()
+        nominal = self._setpoint(point[:3] if xyz is None else xyz, self._axis_e(position))
+        offset = position - nominal
+        self._approach.value = np.where(np.abs(offset) > JOIN_EPS_MM, offset, 0.0)
         self._approach.target = np.zeros_like(position)
         self._approach.speed = np.zeros_like(position)
-        self._runner.cursor.speed_mm_s = 0.0
-        self._runner.invalidate()
+        for runner in (self._runner, self._travel):
+            if runner is not None:  # it goes on from rest
+                runner.cursor.speed_mm_s = 0.0
+                runner.invalidate()
 
     def rejoin(self, position: FloatArray) -> None:
-        if self._job is not None:
-            self._join(position)
+        if self._job is None or self._store.count == 0:
+            return
+        self._place_extruder(position, (self._extruding.front_mm, self._extruding.front_e_mm))
+        # Back to where the setpoints were, on the path or on the way back onto it, which then goes on.
+        self._join(position, None if self._travel is None else self._travel.point()[:3])
 
     def _read(self, deadline: float) -> None:
         """Read and build segments until the store is far enough ahead of the cursor, or ``deadline``."""
@@ -283,43 +375,57 @@ class GcodePlanner(Planner):
         self._job = None
         self._store = PathStore()
         self._runner = Runner(self._store, self._opts.lookahead_segments)
+        self._travel = None
 
     @property
     def job(self) -> GcodeJob | None:
         return self._job
 
-    def _setpoint(self, point: FloatArray) -> FloatArray:
-        """Every axis' setpoint for the effector at x, y, z, e: cable lengths plus trims, the extruder at e, the
-        other axes at home."""
+    def _setpoint(self, xyz: FloatArray, axis_e_mm: float) -> FloatArray:
+        """Every axis' setpoint for the nozzle at ``xyz``: cable lengths plus trims, the extruder at
+        ``axis_e_mm``, the other axes at home."""
         out = self.axes.home.copy()
-        out[self._cables] = self._geometry.lengths(point[None, :3])[0] + self._trims.value
+        out[self._cables] = self._geometry.lengths(xyz[None, :3])[0] + self._trims.value
         if self._extruder is not None:
-            out[self._extruder] = point[3]
+            out[self._extruder] = axis_e_mm
         return out
 
     def step(self, dt_s: float, motion: Motion, feedback: Feedback) -> StepResult:
         if self._job is None:
             raise JobError("no job loaded")
-        opts = self._opts
         joining = not self._approach.settled
         if joining:
             share = APPROACH_SHARE
             self._approach.step(dt_s, self.axes.max_speed * share, self.axes.max_accel * share)
-        stop = motion is Motion.HOLD or joining
+        travel = self._travel
+        # Reverse retracts once and going forward primes again; both wait while travelling onto the path.
+        retract = None if travel is not None or motion is Motion.HOLD else motion is Motion.REVERSE
+        if self._extruder is not None:
+            e_speed, e_accel = self.axes.max_speed[self._extruder], self.axes.max_accel[self._extruder]
+            self._extruding.step_retract(dt_s, retract, e_speed * RETRACT_SHARE, e_accel * RETRACT_SHARE)
+        if travel is not None:
+            direction = -1 if motion is Motion.REVERSE else 1
+            point, velocity, at_rest = travel.step(dt_s, direction, motion is Motion.HOLD or joining)
+            c = travel.cursor
+            back = at_rest and c.index == 0 and c.s_mm <= 1e-9
+            if direction > 0 and at_rest and not joining and motion is Motion.FORWARD:
+                self._travel = None  # on the path: it starts from here at the next tick
+            e, e_rate = self._extruding.axis(self._done_mm(), float(self._runner.point()[3]), 0.0)
+            xyz = point[:3]
+            self._point = np.array([*xyz, self._runner.point()[3]])
+            finished = {Motion.HOLD: at_rest and not joining, Motion.REVERSE: back}.get(motion, False)
+            return self._result(dt_s, xyz, velocity[:3], e, e_rate, finished, None)
+        priming = motion is Motion.FORWARD and not self._extruding.primed
+        stop = motion is Motion.HOLD or joining or priming
         direction = -1 if motion is Motion.REVERSE else 1
         if stop:
             direction = self._runner.cursor.direction
         point, velocity, at_rest = self._runner.step(dt_s, direction, stop)
         self._point = point
-        before = self._trims.value.copy()
-        self._trims.step(dt_s, opts.trim_speed_mm_s, opts.trim_accel_mm_s2)
-        position = self._setpoint(point) + self._approach.value
-        rates = np.zeros(len(self.axes.names))
-        lengths = position[self._cables] - self._trims.value
-        rates[self._cables] = self._geometry.rates(point[None, :3], velocity[None, :3], lengths[None, :])[0]
-        rates[self._cables] += (self._trims.value - before) / dt_s
-        if self._extruder is not None:
-            rates[self._extruder] = velocity[3]
+        distance = self._done_mm()
+        e, e_rate = self._extruding.axis(distance, float(point[3]), float(velocity[3]))
+        if velocity[3] > 0.0 and self._extruding.printing(distance):
+            self._top_z_mm = max(self._top_z_mm if self._top_z_mm is not None else -math.inf, float(point[2]))
         estop = None
         for mark in self._runner.passed_marks:
             if mark.kind == "estop" and motion is Motion.FORWARD:
@@ -329,11 +435,27 @@ class GcodePlanner(Planner):
         self._runner.passed_marks.clear()
         cursor = self._runner.cursor
         if joining or motion is Motion.HOLD:
-            finished = not joining and at_rest
+            finished = not joining and at_rest and self._extruding.retract.settled
         elif motion is Motion.FORWARD:
             finished = at_rest and self._store.complete and cursor.index >= self._store.count - 1
         else:
             finished = at_rest and cursor.index == 0 and cursor.s_mm <= 1e-9
+        return self._result(dt_s, point[:3], velocity[:3], e, e_rate, finished, estop)
+
+    def _result(self, dt_s: float, xyz: FloatArray, velocity: FloatArray, e_mm: float, e_rate: float,
+                finished: bool, estop: str | None) -> StepResult:
+        """The setpoints of the nozzle at ``xyz`` moving at ``velocity`` and the extruder at ``e_mm``, with the
+        trims (ramped here) and the joint-space join added."""
+        opts = self._opts
+        before = self._trims.value.copy()
+        self._trims.step(dt_s, opts.trim_speed_mm_s, opts.trim_accel_mm_s2)
+        position = self._setpoint(xyz, e_mm) + self._approach.value
+        rates = np.zeros(len(self.axes.names))
+        lengths = position[self._cables] - self._trims.value - self._approach.value[self._cables]
+        rates[self._cables] = self._geometry.rates(xyz[None, :], velocity[None, :], lengths[None, :])[0]
+        rates[self._cables] += (self._trims.value - before) / dt_s
+        if self._extruder is not None:
+            rates[self._extruder] = e_rate
         return StepResult(position, rates, finished=finished, estop=estop)
 
     def progress(self) -> tuple[float, float, float]:
@@ -389,7 +511,8 @@ class GcodePlanner(Planner):
         if self._job is None:
             return {"trims_mm": self.trims()}
         record = {"file": self._job.path, "sha256": self._job.sha256, "speed_factor": self._speed,
-                  "trims_mm": self.trims(), "slicer_percent": self._slicer_percent, "path_done_mm": self._done_mm()}
+                  "trims_mm": self.trims(), "slicer_percent": self._slicer_percent, "path_done_mm": self._done_mm(),
+                  "top_z_mm": self._top_z_mm, "extruder": self._extruding.record()}
         resume = self._resume_record()
         if resume is not None:
             record["resume"] = resume
@@ -425,9 +548,11 @@ class GcodePlanner(Planner):
         if store.count == 0 or self._reader is None:
             return None
         row = store.row(c.index)
-        line = int(row.line[0])
+        line, command = int(row.line[0]), int(row.command[0])
         first = c.index
-        while first > 0 and int(store.row(first - 1).line[0]) == line:
+        # Back to the first segment of this command (an arc's chords share it; an M808 loop repeats the line).
+        while first > 0 and int(store.row(first - 1).line[0]) == line and int(store.row(first - 1).command[0]) \
+                == command:
             first -= 1
         head = store.row(first)
         done = float(np.sum(store.window(first, c.index).length)) + c.s_mm
