@@ -50,12 +50,16 @@ def planner_of(driver: Driver) -> GcodePlanner:
     return planner
 
 
-def interrupted(program: str, ticks: int, **options: object) -> dict[str, Any]:
-    """The journal's planner record of ``program`` run for ``ticks``, as it comes back from the file (JSON)."""
+def interrupted(program: str, ticks: int, reverse_ticks: int = 0, **options: object) -> dict[str, Any]:
+    """The journal's planner record of ``program`` run for ``ticks`` (then reversed for ``reverse_ticks``), as it
+    comes back from the file (JSON)."""
     driver = new_driver(**options)
     driver.load(program)
     driver.machine.fire(Event.START)
     driver.tick(ticks)
+    if reverse_ticks:
+        driver.machine.fire(Event.REVERSE)
+        driver.tick(reverse_ticks)
     record: dict[str, Any] = json.loads(json.dumps(planner_of(driver).snapshot(), allow_nan=False))
     return record
 
@@ -234,13 +238,7 @@ def test_any_reverses_retract_at_most_once_and_extrude_the_program_once(sequence
 
 def test_a_resume_after_a_crash_while_reversing_primes_and_does_not_print_twice() -> None:
     program, total_e = tower(layers=4)
-    driver = new_driver()
-    driver.load(program)
-    driver.machine.fire(Event.START)
-    driver.tick(3000)
-    driver.machine.fire(Event.REVERSE)
-    driver.tick(300)
-    record = json.loads(json.dumps(planner_of(driver).snapshot(), allow_nan=False))
+    record = interrupted(program, 3000, reverse_ticks=300)
     extruder = record["extruder"]
     assert extruder["retracted_mm"] == pytest.approx(1.0)  # the default reverse_retract_mm
     assert extruder["front_mm"] > record["path_done_mm"]  # it was behind the printed front
