@@ -30,6 +30,8 @@ _EXTENDED = re.compile(rb"[ \t]*(?:N[ \t]*[0-9]+[ \t]+)?([A-Z_]{2,}[A-Z0-9_]*)(?
 #: The command word, after an optional N line number.
 _HEAD = re.compile(rb"[ \t]*(?:N[ \t]*[0-9]+[ \t]*)?([GMT])[ \t]*([0-9]+)")
 _LETTERS = b"ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+#: A line shorter than this cannot hold a number too large for a float (that takes 309 digits).
+_FINITE_LINE = 300
 #: Words a line can hold without one twice: a command and one of each other letter.
 _MAX_WORDS = 1 + len(_LETTERS)
 #: Commands whose argument is free text (a message or a file name), not words.
@@ -147,7 +149,7 @@ def parse_line(text: bytes, number: int) -> Command:
             if (len(params) == len(parts) - 1 and (not keys or keys.isalpha())
                     and len(code) - len(code.translate(None, _LETTERS)) == len(parts)
                     and b"G" not in keys and b"M" not in keys and b"N" not in keys and b"_" not in code
-                    and math.isfinite(sum(params.values()))):
+                    and (len(code) < _FINITE_LINE or math.isfinite(sum(params.values())))):
                 return command, params
     return _parse_words(code, text, number)
 

@@ -476,7 +476,7 @@ class GcodePlanner(Planner):
 
     def set_speed(self, factor: float) -> float:
         if not math.isfinite(factor) or factor <= 0.0:
-            raise JobError(f"speed factor must be a positive number, got {factor}")
+            raise JobError(f"speed factor must be a positive number, got {factor:g}")
         self._speed = min(factor, self._opts.max_speed_factor)
         self._runner.speed_factor = self._speed
         return self._speed
