@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 import math
 from functools import reduce
 
@@ -156,3 +157,16 @@ def test_extended_commands_are_named_as_such() -> None:
     assert parse_line(b"GET_POSITION", 1) == (b"GET_POSITION", {})
     assert parse_line(b"set_velocity_limit ACCEL=500 ; Klipper\r", 1) == (b"SET_VELOCITY_LIMIT", {})
     assert parse_line(b"N7 EXCLUDE_OBJECT_START NAME=part_1", 1) == (b"EXCLUDE_OBJECT_START", {})
+
+
+@given(st.integers(256, 4096), st.integers(1, 3))
+def test_a_line_over_the_cap_is_refused_with_its_number_and_little_of_its_text(cap: int, before: int) -> None:
+    program = b"G1 X1\n" * before + b"; " + b"x" * (3 * cap) + b"\nG1 X2\n"
+    lines = read_lines(io.BytesIO(program), max_line_bytes=cap)
+    assert [number for number, _, _ in itertools.islice(lines, before)] == list(range(1, before + 1))
+    with pytest.raises(GcodeError) as caught:
+        next(lines)
+    assert caught.value.line == before + 1 and caught.value.column == cap + 1
+    assert "max_line_bytes" in caught.value.message and len(caught.value.text) <= 82
+    # A line at the cap is read.
+    assert len(list(read_lines(io.BytesIO(b"x" * cap + b"\n"), max_line_bytes=cap))) == 1

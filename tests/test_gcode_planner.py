@@ -3,6 +3,9 @@ programs that are refused at load."""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -12,7 +15,7 @@ from tests.gcode_util import HOME, SQUARE, Recorder, distance_to_path, new_drive
 from tests.machine_util import Driver
 from tether.daemon.settings import SettingsError
 from tether.daemon.state import Event, State
-from tether.planners.base import JobError
+from tether.planners.base import JobError, JobSource
 
 
 def run_job(driver: Driver, program: str = SQUARE, ticks: int = 20000) -> None:
@@ -261,3 +264,30 @@ def test_settings_the_cables_cannot_follow_are_refused_naming_the_field(options:
     with pytest.raises(SettingsError) as caught:
         new_driver(**options)
     assert any(path == field and words in reason for path, reason in caught.value.errors), caught.value.errors
+
+
+def test_the_job_runs_from_the_file_its_preflight_read(tmp_path: Path) -> None:
+    """A member of the tether group renamed a refused program over a checked one while it was preflighted, and
+    `start` ran the refused one. The job now runs from the very file that was checked, or not at all."""
+    driver = new_driver()
+    checked, refused = tmp_path / "checked.gcode", tmp_path / "refused.gcode"
+    checked.write_text(SQUARE, encoding="utf-8")
+    refused.write_text("G1 X0 Y0 Z-250 F600\n", encoding="utf-8")  # far below the build volume
+    planner = driver.machine.planner
+    job = planner.prepare(JobSource(name="checked", path=str(checked)))
+    os.replace(refused, checked)
+    with pytest.raises(JobError, match="changed since its preflight"):
+        driver.machine.begin(job)
+    assert driver.machine.state.state is State.IDLE and planner.job is None
+
+    checked.write_text(SQUARE, encoding="utf-8")
+    job = planner.prepare(JobSource(name="checked", path=str(checked)))
+    with checked.open("a", encoding="utf-8") as f:
+        f.write("G1 X0 Y0 Z-250\n")  # written to in place after its preflight
+    with pytest.raises(JobError, match="changed since its preflight"):
+        driver.machine.begin(job)
+
+    link = tmp_path / "link.gcode"
+    link.symlink_to(checked)
+    with pytest.raises(JobError, match="cannot read"):  # never through a symbolic link
+        planner.prepare(JobSource(name="link", path=str(link)))

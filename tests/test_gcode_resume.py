@@ -133,7 +133,7 @@ def test_a_fault_on_the_way_back_continues_the_way_after_clear() -> None:
     driver.tick(300)
     driver.machine.fire(Event.CLEAR)
     assert driver.machine.state.state is State.READY
-    driver.machine.fire(Event.START)
+    driver.machine.fire(Event.RESUME)  # continue (start would run the job again from its first line)
     run_to_end(driver)
     assert driver.machine.state.state is State.IDLE and driver.machine.state.reason is None
     way = nozzle(rec)

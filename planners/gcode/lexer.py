@@ -18,6 +18,8 @@ from typing import BinaryIO
 
 CHUNK_BYTES = 1 << 20
 FIRST_CHUNK_BYTES = 1 << 12
+#: The longest line read (slicers write under 100 bytes; thumbnails in comments under 100 too).
+MAX_LINE_BYTES = 1 << 16
 
 #: A word is a letter and an optional number; anything else that is not whitespace is junk (group 3).
 _TOKEN = re.compile(rb"([A-Z])[ \t]*([-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+))?|(\S)")
@@ -79,10 +81,12 @@ def shown(word: bytes) -> str:
     return text if len(text) <= WORD_CHARS else text[:WORD_CHARS - 1] + "…"
 
 
-def read_lines(stream: BinaryIO, *, offset: int = 0, number: int = 1) -> Iterator[tuple[int, int, bytes]]:
+def read_lines(stream: BinaryIO, *, offset: int = 0, number: int = 1,
+               max_line_bytes: int = MAX_LINE_BYTES) -> Iterator[tuple[int, int, bytes]]:
     """(line number, byte offset, text without the line ending) of every line from byte ``offset``, which is the
     start of line ``number``. The chunks grow from ``FIRST_CHUNK_BYTES`` to ``CHUNK_BYTES``, so that reading a
-    few lines again (a loop's body, M808) costs a few kilobytes, not a megabyte."""
+    few lines again (a loop's body, M808) costs a few kilobytes, not a megabyte. A line longer than
+    ``max_line_bytes`` ends the reading with a GcodeError: nothing of it is kept past the cap."""
     stream.seek(offset)
     rest = b""
     size = min(FIRST_CHUNK_BYTES, CHUNK_BYTES)
@@ -91,11 +95,20 @@ def read_lines(stream: BinaryIO, *, offset: int = 0, number: int = 1) -> Iterato
         lines = (rest + chunk).split(b"\n")
         rest = lines.pop()
         for text in lines:
+            if len(text) > max_line_bytes:
+                raise _too_long(number, text, max_line_bytes)
             yield number, offset, text
             offset += len(text) + 1
             number += 1
+        if len(rest) > max_line_bytes:
+            raise _too_long(number, rest, max_line_bytes)
     if rest:
         yield number, offset, rest
+
+
+def _too_long(number: int, text: bytes, max_line_bytes: int) -> GcodeError:
+    return GcodeError(f"the line is longer than planner.options.max_line_bytes ({max_line_bytes} bytes)", number,
+                      max_line_bytes + 1, text[: max_line_bytes + 1])
 
 
 def _checked(code: bytes, text: bytes, number: int, star: int) -> bytes:

@@ -71,6 +71,8 @@ class GcodeOptions(_Model):
     arc_tolerance_mm: float = Field(0.01, gt=0.0, le=1.0, description="largest chord error of G2/G3 segments")
     on_error: Literal["stop", "skip"] = Field("stop", description="a malformed line stops the job, or is skipped")
     unsupported: Literal["warn", "ignore", "error"] = "warn"
+    max_line_bytes: int = Field(1 << 16, ge=256, le=64 << 20,
+                                description="the longest line a program may have; a longer one is refused at load")
     effector_mass_kg: float = Field(5.0, gt=0.0)
     com_offset_mm: Vec3 = Field((0.0, 0.0, 0.0), description="centre of mass relative to the nozzle")
     tension_min_n: float = Field(20.0, ge=0.0, description="least tension that keeps a cable taut")

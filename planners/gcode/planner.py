@@ -15,6 +15,8 @@ import io
 import itertools
 import logging
 import math
+import os
+import stat
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -78,6 +80,7 @@ class GcodeJob(Job):
     duration_s: float
     report: dict[str, Any] = field(repr=False)
     resume: dict[str, Any] | None = None  # the journal record this job continues from
+    identity: tuple[int, int, int, int] | None = None  # the file the preflight read (file_identity)
 
     def summary(self) -> dict[str, Any]:
         r = self.report
@@ -86,10 +89,36 @@ class GcodeJob(Job):
                 "warnings": r["violation_counts"]}
 
     def open(self) -> BinaryIO:
+        """The program's bytes: the file the preflight read, or JobError when the path now names another file
+        or the file was changed (another user renaming a refused program over a checked one, an edit)."""
         if self.text is not None:
             return io.BytesIO(self.text)
         assert self.path is not None
-        return open(self.path, "rb")
+        stream = open_program(self.path)
+        if file_identity(stream) != self.identity:
+            stream.close()
+            raise JobError(f"{self.path} changed since its preflight (another file now has its name, or it was "
+                           "written to): load it again")
+        return stream
+
+
+def open_program(path: str) -> BinaryIO:
+    """Open a program for reading, never through a symbolic link (its last component), never blocking on a FIFO."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise JobError(f"{path}: cannot read: {exc.strerror}") from None
+    stream = os.fdopen(fd, "rb")
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        stream.close()
+        raise JobError(f"{path}: not a regular file")
+    return stream
+
+
+def file_identity(stream: BinaryIO) -> tuple[int, int, int, int]:
+    """What tells one file's contents from another's without reading them: device, inode, size, change time."""
+    info = os.fstat(stream.fileno())
+    return info.st_dev, info.st_ino, info.st_size, info.st_ctime_ns
 
 
 def file_digest(stream: BinaryIO) -> tuple[str, int]:
@@ -174,10 +203,8 @@ class GcodePlanner(Planner):
         text = source.text.encode() if source.text is not None else None
         if text is None and source.path is None:
             raise JobError("nothing to load: give a G-code file")
-        try:
-            stream: BinaryIO = io.BytesIO(text) if text is not None else open(str(source.path), "rb")  # noqa: SIM115
-        except OSError as exc:
-            raise JobError(f"{source.path}: cannot read: {exc.strerror}") from None
+        stream: BinaryIO = io.BytesIO(text) if text is not None else open_program(str(source.path))
+        identity = file_identity(stream) if text is None else None
         with stream:
             sha256, size = file_digest(stream)
             stream.seek(0)
@@ -195,7 +222,8 @@ class GcodePlanner(Planner):
                            data={"violations": refused[:20], "counts": dict(report.violation_counts)})
         for v in report.violations:
             log.warning("%s: line %d: %s", source.name, v["line"], v["message"])
-        return GcodeJob(source.name, source.path, text, sha256, size, report.duration_s, report.as_dict())
+        return GcodeJob(source.name, source.path, text, sha256, size, report.duration_s, report.as_dict(),
+                        identity=identity)
 
     # ----- running ---------------------------------------------------------------------------------------------
 
@@ -210,10 +238,12 @@ class GcodePlanner(Planner):
 
     def _open(self, job: GcodeJob, start: ResumePoint) -> None:
         """Make ``job`` current from ``start``. Live overrides (speed factor, trims) belong to one job: each job
-        starts without them."""
+        starts without them. A job whose file cannot be opened (or changed since its preflight) leaves the
+        current one as it was."""
+        stream = job.open()
         self._close()
         self._job = job
-        self._stream = job.open()
+        self._stream = stream
         self._reader = ProgramReader(self._stream, self._opts, start, RUNTIME_BATCH_SEGMENTS, keep_modals=True)
         self._batches = iter(self._reader)
         self._reset_overrides()

@@ -41,7 +41,8 @@ class ProgramReader:
                                        start.feed_mm_s, ProgramStats(), batch_segments)
         self.builder = SegmentBuilder(options.machine_limits(), keep_modals)
         self._stream = stream
-        self._lines = read_lines(stream, offset=start.offset, number=start.line)
+        self._lines = read_lines(stream, offset=start.offset, number=start.line,
+                                 max_line_bytes=options.max_line_bytes)
 
     @property
     def stats(self) -> ProgramStats:
@@ -53,7 +54,7 @@ class ProgramReader:
 
 
     def _reread(self, offset: int, number: int) -> Iterator[tuple[int, int, bytes]]:
-        return read_lines(self._stream, offset=offset, number=number)
+        return read_lines(self._stream, offset=offset, number=number, max_line_bytes=self.options.max_line_bytes)
 
 
 def start_point(options: GcodeOptions, position: FloatArray | None = None) -> ResumePoint:
