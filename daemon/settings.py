@@ -7,7 +7,9 @@ boundary); every other field needs the machine idle, and a reload that changes o
 from __future__ import annotations
 
 import math
+import re
 import tomllib
+import typing
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple
@@ -22,9 +24,11 @@ RESTART: dict[str, Any] = {"live": True, "restart": True}
 
 
 class Model(BaseModel):
-    """Base for every settings table: unknown keys are errors (a key nobody reads is a typo)."""
+    """Base for every settings table: unknown keys are errors (a key nobody reads is a typo), types are strict
+    (``rate_hz = "250"`` and ``max_mm = true`` are errors, not coerced; an integer is a fine float) and numbers
+    are finite (TOML can write ``inf`` and ``nan``)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class MachineSection(Model):
@@ -59,6 +63,26 @@ class ServerSection(Model):
     max_requests_per_s: float = Field(1000.0, gt=0.0, le=1e6, json_schema_extra=LIVE,
                                       description="per connection, after a burst; estop is never limited")
     request_burst: int = Field(2000, ge=1, le=1_000_000, json_schema_extra=LIVE)
+    # Back-pressure and fairness (tether.daemon.server): a reload applies to connections already open.
+    max_work_ms_per_s: float = Field(200.0, gt=0.0, le=1000.0, json_schema_extra=LIVE,
+                                     description="daemon time one connection's requests may take a second, as "
+                                     "measured, after a burst of work_burst_ms; estop is never limited")
+    work_burst_ms: float = Field(1000.0, gt=0.0, le=60_000.0, json_schema_extra=LIVE)
+    max_in_flight_requests: int = Field(16, ge=1, le=4096, json_schema_extra=LIVE,
+                                        description="requests one connection may have running; at the cap tetherd "
+                                        "runs no more of its requests and soon stops reading it (estop excepted)")
+    max_connections_per_uid: int = Field(64, ge=1, le=4096, json_schema_extra=LIVE,
+                                         description="connections one user may hold (root and the daemon's own "
+                                         "user excepted)")
+    reserved_control_connections: int | None = Field(
+        None, ge=0, le=4095, json_schema_extra=LIVE, description="of max_connections, slots only peers with "
+        "control access may take, so that an estop always finds one (default: a quarter, at most 16)")
+    idle_timeout_s: float = Field(600.0, gt=0.0, le=86_400.0, json_schema_extra=LIVE,
+                                  description="a connection that sends nothing, has nothing running and no "
+                                  "subscription for this long is closed")
+    slow_reader_timeout_s: float = Field(10.0, gt=0.0, le=3600.0, json_schema_extra=LIVE,
+                                         description="a peer that takes none of the output waiting for it for this "
+                                         "long is dropped")
     socket_group: str | None = Field(None, json_schema_extra=RESTART,
                                      description="group of the socket the daemon binds itself (mode 0660)")
     program_dirs: list[str] = Field(default_factory=list, json_schema_extra=LIVE,
@@ -79,6 +103,21 @@ class ServerSection(Model):
         if name is not None:
             group_id(name)
         return name
+
+    @field_validator("reserved_control_connections")
+    @classmethod
+    def _reserve_leaves_room(cls, reserved: int | None, info: ValidationInfo) -> int | None:
+        total = info.data.get("max_connections")
+        if reserved is not None and total is not None and reserved >= total:
+            raise ValueError(f"must be below max_connections ({total})")
+        return reserved
+
+    @property
+    def control_reserve(self) -> int:
+        """Connection slots kept for control peers."""
+        if self.reserved_control_connections is not None:
+            return self.reserved_control_connections
+        return min(16, self.max_connections // 4)
 
 
 class JournalSection(Model):
@@ -276,8 +315,27 @@ class SettingsError(Exception):
         super().__init__(f"{source}: {detail}")
 
 
-def _path(loc: tuple[int | str, ...]) -> str:
-    return ".".join(str(part) for part in loc)
+#: The tags pydantic puts in an error's location for the member of a union it tried: an axis' kind, or a type
+#: ("constrained-float", "literal['auto']", "int"). No settings field is named so.
+AXIS_KINDS = frozenset(str(cls.model_fields["kind"].default) for cls in typing.get_args(AxisSettings))
+_UNION_TAG = re.compile(r".*[-\[].*|int|float|str|bool|none")
+
+
+def _field_path(loc: tuple[int | str, ...]) -> str:
+    """The dotted path of the field an error is about, without the union tags pydantic adds (the user wrote
+    ``axes.cable1.max_mm``, not ``axes.cable1.linear.max_mm``)."""
+    parts = [str(part) for part in loc]
+    if len(parts) > 2 and parts[0] == "axes" and parts[2] in AXIS_KINDS:
+        del parts[2]
+    return ".".join(part for i, part in enumerate(parts) if i < 2 or not _UNION_TAG.fullmatch(part))
+
+
+def _errors(exc: ValidationError) -> list[tuple[str, str]]:
+    """(field, reason) per field: the reasons of the members of one union are joined into one entry."""
+    errors: dict[str, list[str]] = {}
+    for error in exc.errors():
+        errors.setdefault(_field_path(error["loc"]), []).append(error["msg"])
+    return [(path, " or ".join(dict.fromkeys(reasons))) for path, reasons in errors.items()]
 
 
 def parse_settings(data: dict[str, Any], source: str = "<settings>") -> Settings:
@@ -285,7 +343,7 @@ def parse_settings(data: dict[str, Any], source: str = "<settings>") -> Settings
     try:
         settings = Settings.model_validate(data)
     except ValidationError as exc:
-        raise SettingsError(source, [(_path(e["loc"]), e["msg"]) for e in exc.errors()]) from None
+        raise SettingsError(source, _errors(exc)) from None
     from tether.daemon.plugins import validate_plugin_options  # late: plugins import settings
 
     errors = validate_plugin_options(settings)
