@@ -106,8 +106,12 @@ class AccessPolicy:
                    frozenset(map(user_id, server.read_users)), frozenset(map(group_id, server.read_groups)),
                    server.others, os.getuid())
 
+    def is_operator(self, peer: Peer) -> bool:
+        """Root or the daemon's own user: always control, and held to no per-user connection budget."""
+        return peer.uid in (0, self.own_uid)
+
     def level(self, peer: Peer) -> Level:
-        if peer.uid in (0, self.own_uid) or peer.uid in self.control_uids or peer.groups & self.control_gids:
+        if self.is_operator(peer) or peer.uid in self.control_uids or peer.groups & self.control_gids:
             return "control"
         if peer.uid in self.read_uids or peer.groups & self.read_gids:
             return "read"

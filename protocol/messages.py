@@ -6,18 +6,34 @@ against. Planners add their own entries at run time (see tether.planners.base.Pl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from tether.protocol.states import Event, State
 
 
 class Message(BaseModel):
-    """Params: a key the daemon does not know is an error (a typo must not be ignored)."""
+    """Params: a key the daemon does not know is an error (a typo must not be ignored), and so is a number that
+    is not finite (JSON has none, but 1e400 overflows to one)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def first_non_finite(value: Any, path: str = "") -> str | None:
+    """The dotted path of the first infinite or NaN float in a JSON value (``value`` itself: ""), else None.
+    The server refuses such params by that path, whatever the method's model says of the field."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else path
+    children = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, child in children:
+        found = first_non_finite(child, f"{path}.{key}" if path else str(key))
+        if found is not None:
+            return found
+    return None
 
 
 class Result(BaseModel):
@@ -144,10 +160,28 @@ class StatusResult(Result):
 # ----- settings ------------------------------------------------------------------------------------------------
 
 
+#: The speed factors `set speed_factor` accepts; a planner may cap the upper end lower (the reply says). Below the
+#: floor a job would crawl for days while it says running (5e-324 once did).
+MIN_SPEED_FACTOR = 0.01
+MAX_SPEED_FACTOR = 100.0
+
+
 class SetParams(Message):
     path: str = Field(min_length=1, max_length=200,
                       description="speed_factor, or a dotted settings field such as logging.level")
-    value: Any
+    value: Any = Field(description=f"speed_factor: a number from {MIN_SPEED_FACTOR:g} to {MAX_SPEED_FACTOR:g}")
+
+    @field_validator("value")
+    @classmethod
+    def _speed_factor_in_range(cls, value: Any, info: ValidationInfo) -> Any:
+        if info.data.get("path") != "speed_factor":
+            return value  # a settings field: the settings model checks it
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not number or not MIN_SPEED_FACTOR <= value <= MAX_SPEED_FACTOR:
+            raise PydanticCustomError("speed_factor", "speed_factor must be a number from {low} to {high}, got "
+                                      "{got}", {"low": MIN_SPEED_FACTOR, "high": MAX_SPEED_FACTOR,
+                                               "got": repr(value)[:40]})
+        return float(value)
 
 
 class SetResult(Result):

@@ -135,10 +135,9 @@ def test_unknown_method_bad_params_and_invalid_requests(shared_tetherd: Daemon) 
                 assert error["data"]["field"] == bad_field, (method, params, error)
                 assert bad_field in error["message"], (method, params, error)
 
-            # Requests that are not requests at all: the id cannot be trusted, so it is null.
+            # Requests that are not requests at all: the id cannot be trusted, so it is null. (Arrays are
+            # batches: tests/test_framing.py.)
             for frame, what in [
-                (b"[1, 2, 3]\n", "a JSON array"),
-                (b'[{"jsonrpc": "2.0", "id": 1, "method": "status"}]\n', "a batch"),
                 (b"42\n", "a number"),
                 (b'"status"\n', "a string"),
                 (b'{"id": 7, "method": "status"}\n', "no jsonrpc member"),
