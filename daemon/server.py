@@ -28,6 +28,7 @@ import asyncio
 import contextlib
 import fcntl
 import logging
+import math
 import os
 import socket
 import time
@@ -58,6 +59,9 @@ SLICE_S = 0.002
 MIN_PREDICTED_S = 20e-6
 #: How fast a method's predicted cost follows what its requests measured.
 COST_SMOOTHING = 0.2
+#: How long a connection's reader may take frames off its socket before it lets the event loop run: long
+#: enough to read far ahead for an estop (a frame costs microseconds when it is only queued), short next to a tick.
+READ_SLICE_S = 0.0002
 #: How often connections are checked for the idle and slow-reader timeouts, at most.
 SWEEP_S = 1.0
 
@@ -132,6 +136,11 @@ class _Protocol(asyncio.StreamReaderProtocol):
         loop = asyncio.get_running_loop()
         writer = CountingWriter(stream, self, self._in, loop)
         self._serving = loop.create_task(self._owner._serve(self._in, writer, self))
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        super().connection_lost(exc)
+        if self.conn is not None:  # whatever its reader waits for (room in its queue), the peer is gone
+            self._owner._drop(self.conn)
 
     def pause_writing(self) -> None:
         super().pause_writing()
@@ -248,8 +257,11 @@ def _field_errors(exc: ValidationError) -> list[dict[str, str]]:
 
 
 def _valid_id(request_id: Any) -> bool:
-    """A string, a number or null, as JSON-RPC 2.0 says (fractional and negative numbers included)."""
-    return isinstance(request_id, str | int | float | type(None)) and not isinstance(request_id, bool)
+    """A string, a number or null, as JSON-RPC 2.0 says (fractional and negative numbers included; not one
+    beyond the float range, which no reply could carry back)."""
+    if isinstance(request_id, float):
+        return math.isfinite(request_id)
+    return isinstance(request_id, str | int | type(None)) and not isinstance(request_id, bool)
 
 
 def _check_envelope(message: dict[str, Any]) -> None:
@@ -345,6 +357,7 @@ class Server:
         protocol.conn = conn
         conn.room.set()
         try:
+            step = time.perf_counter()
             while True:
                 await conn.room.wait()
                 try:
@@ -357,7 +370,9 @@ class Server:
                 conn.last_active_s = time.monotonic()
                 if frame.strip():
                     self._take(conn, frame, limit)
-                await asyncio.sleep(0)  # one frame a step: a client's backlog never holds the event loop
+                if time.perf_counter() - step > READ_SLICE_S:  # a backlog of frames never holds the event loop
+                    await asyncio.sleep(0)
+                    step = time.perf_counter()
         except (ConnectionError, OSError):
             pass  # the client went away mid-frame
         finally:

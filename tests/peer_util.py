@@ -3,6 +3,7 @@ the daemon's SO_PEERCRED sees a real other peer. A fork needs no interpreter the
 
 from __future__ import annotations
 
+import grp
 import json
 import os
 import select
@@ -13,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from tests.e2e_util import Daemon, StartDaemon, printer9_sweep_text
 
 NOBODY = 65534  # uid nobody and gid nogroup on Debian-like systems
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="connecting as another user needs root")
@@ -106,3 +109,14 @@ def shared_socket_dir() -> Path:
     folder = Path(tempfile.mkdtemp(prefix="tacc", dir="/tmp"))
     folder.chmod(0o711)
     return folder
+
+
+def start_shared(tetherd: StartDaemon, server: str, machine: str | None = None) -> Daemon:
+    """A daemon whose socket (0660, group nogroup, in a folder of its own) another user can reach; ``server`` is
+    more of its [server] table, ``machine`` the rest of its settings (printer9 by default)."""
+    folder = shared_socket_dir()
+    config = (machine or printer9_sweep_text()) + \
+        f'\n[server]\nsocket_group = "{grp.getgrgid(NOBODY).gr_name}"\n{server}\n'
+    daemon = tetherd(config_text=config, socket_path=str(folder / "t.sock"))
+    daemon.cleanup.append(folder)
+    return daemon

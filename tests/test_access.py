@@ -8,11 +8,8 @@ import grp
 import math
 import os
 import pwd
-import shutil
 import socket
 import time
-from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -28,7 +25,7 @@ from tests.e2e_util import (
     run,
     until,
 )
-from tests.peer_util import NOBODY, as_user, calls, needs_root, shared_socket_dir
+from tests.peer_util import NOBODY, as_user, calls, needs_root, start_shared
 from tether.daemon.access import AccessPolicy, Peer, allows
 from tether.daemon.settings import SettingsError, parse_settings
 from tether.protocol.errors import ErrorCode
@@ -106,23 +103,10 @@ CONTROL_CALLS: list[tuple[str, dict[str, Any]]] = [
     ("load", {"path": 42, "bogus": True})]  # refused before its params are even looked at
 
 
-@pytest.fixture
-def socket_dir() -> Iterator[Path]:
-    folder = shared_socket_dir()
-    yield folder
-    shutil.rmtree(folder, ignore_errors=True)
-
-
-def start_shared(tetherd: StartDaemon, socket_dir: Path, server: str) -> Daemon:
-    """A daemon whose socket (0660, group nogroup) another user can reach."""
-    config = printer9_sweep_text() + f'\n[server]\nsocket_group = "{grp.getgrgid(NOBODY).gr_name}"\n{server}\n'
-    return tetherd(config_text=config, socket_path=str(socket_dir / "t.sock"))
-
-
 @needs_root
 @pytest.mark.slow
-def test_a_read_only_peer_may_query_and_subscribe_but_moves_nothing(tetherd: StartDaemon, socket_dir: Path) -> None:
-    daemon = start_shared(tetherd, socket_dir, 'control_groups = ["20"]')
+def test_a_read_only_peer_may_query_and_subscribe_but_moves_nothing(tetherd: StartDaemon) -> None:
+    daemon = start_shared(tetherd, 'control_groups = ["20"]')
     path = daemon.socket_path
     replies = as_user(NOBODY, NOBODY, [NOBODY], lambda: calls(path, READ_CALLS + CONTROL_CALLS))
     for (method, _), reply in zip(READ_CALLS, replies[:len(READ_CALLS)], strict=True):
@@ -142,8 +126,8 @@ def test_a_read_only_peer_may_query_and_subscribe_but_moves_nothing(tetherd: Sta
 
 @needs_root
 @pytest.mark.slow
-def test_a_control_group_may_move_the_machine(tetherd: StartDaemon, socket_dir: Path) -> None:
-    daemon = start_shared(tetherd, socket_dir, 'control_groups = ["20"]')
+def test_a_control_group_may_move_the_machine(tetherd: StartDaemon) -> None:
+    daemon = start_shared(tetherd, 'control_groups = ["20"]')
     path = daemon.socket_path
     # nobody with dialout (gid 20) among its supplementary groups: SO_PEERGROUPS tells the daemon.
     replies = as_user(NOBODY, NOBODY, [NOBODY, 20], lambda: calls(path, [
@@ -154,9 +138,8 @@ def test_a_control_group_may_move_the_machine(tetherd: StartDaemon, socket_dir: 
 
 @needs_root
 @pytest.mark.slow
-def test_others_none_refuses_even_status_and_a_reload_applies_at_once(tetherd: StartDaemon,
-                                                                        socket_dir: Path) -> None:
-    daemon = start_shared(tetherd, socket_dir, 'others = "read"')
+def test_others_none_refuses_even_status_and_a_reload_applies_at_once(tetherd: StartDaemon) -> None:
+    daemon = start_shared(tetherd, 'others = "read"')
     path = daemon.socket_path
     assert "result" in as_user(NOBODY, NOBODY, [NOBODY], lambda: calls(path, [("status", {})]))[0]
     daemon.write_settings(daemon.settings_text().replace('others = "read"', 'others = "none"'))
@@ -169,8 +152,8 @@ def test_others_none_refuses_even_status_and_a_reload_applies_at_once(tetherd: S
 
 
 @needs_root
-def test_a_user_outside_the_socket_group_cannot_even_connect(tetherd: StartDaemon, socket_dir: Path) -> None:
-    daemon = start_shared(tetherd, socket_dir, "")
+def test_a_user_outside_the_socket_group_cannot_even_connect(tetherd: StartDaemon) -> None:
+    daemon = start_shared(tetherd, "")
     other = pwd.getpwnam("daemon")  # not in nogroup: the 0660 socket keeps it out before tetherd is asked
     with pytest.raises(AssertionError, match="PermissionError"):
         as_user(other.pw_uid, other.pw_gid, [other.pw_gid], lambda: calls(daemon.socket_path, [("ping", {})]))

@@ -142,9 +142,9 @@ def test_fractional_negative_and_null_ids_come_back_as_sent(request_id: Any) -> 
     assert reply["id"] == request_id and "monotonic_s" in reply["result"], reply
 
 
-@pytest.mark.parametrize("request_id", [True, [1], {"a": 1}])
-def test_an_id_that_is_no_string_number_or_null_is_an_invalid_request(request_id: Any) -> None:
-    [reply] = exchange(encode({"jsonrpc": "2.0", "id": request_id, "method": "ping"}))
+@pytest.mark.parametrize("request_id", [b"true", b"[1]", b'{"a": 1}', b"1e400"])
+def test_an_id_that_is_no_string_number_or_null_is_an_invalid_request(request_id: bytes) -> None:
+    [reply] = exchange(b'{"jsonrpc": "2.0", "method": "ping", "id": ' + request_id + b"}")
     assert reply["id"] is None and reply["error"]["code"] == ErrorCode.INVALID_REQUEST, reply
     assert reply["error"]["data"] == {"field": "id"}
 

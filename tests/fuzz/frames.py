@@ -6,16 +6,19 @@ derived from them quickly (hypothesis alone draws a few hundred frames a second)
 deleted, cut short, spliced from two frames, random bytes outright, or repeated, from a random generator that hypothesis
 seeds, so every batch is reproducible.
 
-Each frame is classified the way the server will see it: a JSON object with a string or integer id gets exactly
-one reply carrying that id (the sender makes ids unique); anything else that is not blank gets one error reply
-with id null. A derived frame that would be a notification (an object without id: no reply when it succeeds) is
-numbered instead, so that no frame may go unanswered unnoticed.
+Each frame is classified the way the server will see it: a JSON object with a usable id (a string, a finite
+number, null) gets exactly one reply carrying that id (the sender makes ids unique); a batch (an array) gets one
+array with a reply per element (an empty one, a single error); anything else that is not blank gets one error
+reply with id null. A derived object that would be a notification (no id: no reply, whatever becomes of it) is
+numbered instead, in a batch too, so that no frame may go unanswered unnoticed.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import random
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -64,19 +67,23 @@ def _not_a_request_object(value: Any) -> bool:
 
 
 def _has_id(message: dict[str, Any]) -> bool:
-    return isinstance(message.get("id"), str | int) and not isinstance(message.get("id"), bool)
+    request_id = message.get("id")
+    if isinstance(request_id, float):
+        return math.isfinite(request_id)
+    return isinstance(request_id, str | int | type(None)) and not isinstance(request_id, bool) and "id" in message
 
 
 bad_envelopes = json_values.filter(_not_a_request_object).map(lambda v: json.dumps(v).encode())
 oversize = st.integers(MAX_FRAME_BYTES + 1, 3 * MAX_FRAME_BYTES).map(
     lambda n: b'{"jsonrpc":"2.0","method":"ping","params":{"x":"' + b"a" * n + b'"}}')
 
-#: One hypothesis frame: a request to number (a dict) or finished bytes.
-Seed = dict[str, Any] | bytes
+#: One hypothesis frame: a request to number (a dict), a batch of them (a list) or finished bytes.
+Seed = dict[str, Any] | list[Any] | bytes
 
 
 def seeds(control: bool) -> st.SearchStrategy[Seed]:
-    return st.one_of(requests(control), requests(control), bad_envelopes, oversize)
+    return st.one_of(requests(control), requests(control), bad_envelopes, oversize,
+                     st.lists(requests(control) | json_values, max_size=4))
 
 
 def batches(control: bool, size: int) -> st.SearchStrategy[tuple[list[Seed], int, list[int]]]:
@@ -89,25 +96,41 @@ def batches(control: bool, size: int) -> st.SearchStrategy[tuple[list[Seed], int
 @dataclass(frozen=True)
 class Frame:
     data: bytes  # one line, without its newline
-    reply_id: int | str | None  # the id its one reply carries
+    replies: tuple[int | str | None, ...]  # the ids its reply carries: one, or one per element of a batch
 
 
-def classify(data: bytes, next_id: int) -> Frame | None:
-    """The frame as the server will see it, renumbered when it would carry an id (or be a notification);
-    None when the server would skip it (a blank line)."""
+def classify(data: bytes, ids: Iterator[int]) -> Frame | None:
+    """The frame as the server will see it, renumbered where it would carry an id (or be a notification); None
+    when the server would skip it (a blank line)."""
     data = data.replace(b"\n", b"")
     if len(data) > MAX_FRAME_BYTES:  # measured before the server drops a trailing \r, as it does
-        return Frame(data, None)
+        return Frame(data, (None,))
     data = data.rstrip(b"\r")
     if not data.strip():
         return None
     try:
-        message = json.loads(data, parse_constant=_not_json)  # NaN and Infinity are not JSON
-        if isinstance(message, dict) and (_has_id(message) or "id" not in message):
-            return Frame(json.dumps({**message, "id": next_id}, allow_nan=False).encode(), next_id)
-    except (ValueError, RecursionError):  # a number too large for a float also ends up here, as inf
-        pass
-    return Frame(data, None)
+        message = json.loads(data.decode("utf-8"), parse_constant=_not_json)  # NaN and Infinity are not JSON
+    except (ValueError, RecursionError):  # not UTF-8, or not JSON (a BOM or a NUL is not JSON text either)
+        return Frame(data, (None,))
+    if isinstance(message, dict) and (_has_id(message) or "id" not in message):
+        return _renumbered({**message, "id": (reply := next(ids))}, (reply,))
+    if isinstance(message, list) and message:
+        elements, replies = [], []
+        for element in message:
+            if isinstance(element, dict) and (_has_id(element) or "id" not in element):
+                element = {**element, "id": next(ids)}
+            elements.append(element)
+            replies.append(element["id"] if isinstance(element, dict) and _has_id(element) else None)
+        return _renumbered(elements, tuple(replies))
+    return Frame(data, (None,))
+
+
+def _renumbered(message: Any, replies: tuple[int | str | None, ...]) -> Frame:
+    try:
+        data = json.dumps(message, allow_nan=False).encode()
+    except ValueError:  # a number that overflowed to an infinity: sent as one, a parse error
+        return Frame(json.dumps(message).encode(), (None,))
+    return Frame(data, replies) if len(data) <= MAX_FRAME_BYTES else Frame(data, (None,))
 
 
 def _not_json(name: str) -> None:

@@ -40,6 +40,8 @@ SERVER = f"""
 max_frame_bytes = {MAX_FRAME_BYTES}
 max_requests_per_s = 1000000.0
 request_burst = 1000000
+max_work_ms_per_s = 1000.0
+work_burst_ms = 60000.0
 """
 
 

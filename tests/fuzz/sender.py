@@ -47,7 +47,7 @@ class Sender:
     def batch(self, seeds: list[Seed], rng_seed: int, cuts: list[int]) -> None:
         raw = [seed if isinstance(seed, bytes) else json.dumps(seed).encode() for seed in seeds]
         raw += derive(random.Random(rng_seed), raw, DERIVED_PER_FRAME * len(raw))
-        frames = [frame for data in raw if (frame := classify(data, next(self.ids))) is not None]
+        frames = [frame for data in raw if (frame := classify(data, self.ids)) is not None]
         stream = b"".join(frame.data + b"\n" for frame in frames)
         position = 0
         for cut in itertools.cycle(cuts):
@@ -59,8 +59,8 @@ class Sender:
         self.frames += len(frames)
 
     def _replies(self, frames: list[Frame]) -> None:
-        expected = {frame.reply_id for frame in frames if frame.reply_id is not None}
-        null_replies = len(frames) - len(expected)
+        expected = {reply for frame in frames for reply in frame.replies if reply is not None}
+        null_replies = sum(reply is None for frame in frames for reply in frame.replies)
         while expected or null_replies:
             try:
                 line = self.reader.readline()  # each read waits at most REPLY_TIMEOUT_S
@@ -69,24 +69,30 @@ class Sender:
             if not line:
                 raise AssertionError(f"no reply for {len(expected)} request(s) and {null_replies} bad frame(s) of "
                                      f"this batch: {[frame.data[:200] for frame in frames][:10]}")
-            reply = json.loads(line)
-            if reply.get("method") == "notify":
+            message = json.loads(line)
+            if isinstance(message, dict) and message.get("method") == "notify":
                 continue
-            assert reply.get("jsonrpc") == "2.0" and ("result" in reply) != ("error" in reply), reply
-            if "error" in reply:
-                code = reply["error"]["code"]
-                assert code in CODES and code != ErrorCode.INTERNAL_ERROR, reply
-                self.codes[ErrorCode(code).name.lower()] += 1
-            else:
-                self.codes["ok"] += 1
-            request_id = reply.get("id")
-            if request_id is None:
-                null_replies -= 1
-                assert null_replies >= 0, (f"more null-id replies than bad frames: {reply}; frames expecting "
-                                           f"an id: {[f.data[:300] for f in frames if f.reply_id in expected]}")
-            else:
-                assert request_id in expected, f"a reply to no request of this batch, or a second one: {reply}"
-                expected.discard(request_id)
+            for reply in message if isinstance(message, list) else [message]:  # a batch: one array of replies
+                null_replies = self._reply(reply, expected, null_replies, frames)
+
+    def _reply(self, reply: dict[str, Any], expected: set[int | str], null_replies: int, frames: list[Frame]) -> int:
+        """Check one reply against what the batch expects; returns the null-id replies still due."""
+        assert reply.get("jsonrpc") == "2.0" and ("result" in reply) != ("error" in reply), reply
+        if "error" in reply:
+            code = reply["error"]["code"]
+            assert code in CODES and code != ErrorCode.INTERNAL_ERROR, reply
+            self.codes[ErrorCode(code).name.lower()] += 1
+        else:
+            self.codes["ok"] += 1
+        request_id = reply.get("id")
+        if request_id is None:
+            null_replies -= 1
+            assert null_replies >= 0, (f"more null-id replies than bad frames: {reply}; frames expecting an id: "
+                                       f"{[f.data[:300] for f in frames if set(f.replies) & expected]}")
+        else:
+            assert request_id in expected, f"a reply to no request of this batch, or a second one: {reply}"
+            expected.discard(request_id)
+        return null_replies
 
     def close(self) -> None:
         self.reader.close()
