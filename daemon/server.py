@@ -54,7 +54,7 @@ MAX_UNREAD_BYTES = 16 << 20
 #: Output waiting for the peer above which its requests wait (and below a quarter of which they run again).
 OUTPUT_HIGH_WATER_BYTES = 256 * 1024
 #: Predicted work the dispatcher starts in one pass of the event loop before it lets everything else run.
-SLICE_S = 0.002
+SLICE_S = 0.001
 #: The least a request is predicted to cost (a method not seen yet, a refused frame).
 MIN_PREDICTED_S = 20e-6
 #: How fast a method's predicted cost follows what its requests measured.
@@ -321,11 +321,8 @@ class Server:
             self._server.close()
         if self._sweeper is not None:
             self._sweeper.cancel()
-        self._ready.clear()
         for conn in list(self.connections):
-            conn.writer.close()
-            for sub in conn.subscriptions.values():
-                sub.cancel()
+            self._drop(conn)
             for task in conn.tasks:
                 task.cancel()
         if self._server is not None:
@@ -360,6 +357,8 @@ class Server:
             step = time.perf_counter()
             while True:
                 await conn.room.wait()
+                if conn not in self.connections:
+                    break  # closed by the daemon (idle, evicted, shut down): what it still sent is not read
                 try:
                     frame = await read_frame(reader, limit)
                 except FrameTooLarge as exc:

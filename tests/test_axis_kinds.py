@@ -48,10 +48,10 @@ def test_reversible_rotor_and_bad_fields_name_what_is_wrong() -> None:
     spec = axis_spec(parse_settings(_settings(r2={"kind": "velocity", "max_speed_rad_s": 10.0,
                                                   "max_accel_rad_s2": 5.0, "reversible": True})))
     assert spec.min_pos[3] == -10.0
-    with pytest.raises(SettingsError, match=r"axes\.head\.continuous\.min_rad"):
+    with pytest.raises(SettingsError, match=r"axes\.head\.min_rad"):
         parse_settings(_settings(head={"kind": "continuous", "min_rad": 0.0, "max_speed_rad_s": 6.0,
                                        "max_accel_rad_s2": 30.0}))
-    with pytest.raises(SettingsError, match=r"axes\.rotor\.velocity\.max_accel_rad_s2"):
+    with pytest.raises(SettingsError, match=r"axes\.rotor\.max_accel_rad_s2"):
         parse_settings(_settings(rotor={"kind": "velocity", "max_speed_rad_s": 10.0, "max_accel_rad_s2": -1.0}))
 
 
