@@ -27,6 +27,7 @@ from tests.e2e_util import (
     RawConn,
     StartDaemon,
     error_of,
+    printer9_sweep_text,
     rpc_sync,
     rss_kib,
     run,
@@ -253,9 +254,10 @@ def test_one_pipelining_client_cannot_starve_another_clients_ping(tetherd: Start
 
 
 def test_the_work_budget_charges_what_a_request_really_costs(tetherd: StartDaemon) -> None:
-    daemon = daemon_with(tetherd, "max_requests_per_s = 1000000.0\nrequest_burst = 1000000\n"
-                                  "max_work_ms_per_s = 20.0\nwork_burst_ms = 200.0")
-    count = 300
+    # printer9: a status (ten axes, two transports) costs the daemon about twenty pings.
+    daemon = tetherd(config_text=printer9_sweep_text() + "\n[server]\nmax_requests_per_s = 1000000.0\n"
+                     "request_burst = 1000000\nmax_work_ms_per_s = 20.0\nwork_burst_ms = 200.0\n")
+    count = 500
 
     async def pipelined(method: str) -> list[dict[str, Any]]:
         conn = await RawConn.open(daemon.socket_path)
