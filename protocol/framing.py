@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-import asyncio
 import codecs
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tether.protocol.errors import ErrorCode, RpcError
+
+if TYPE_CHECKING:
+    import asyncio
 
 DEFAULT_MAX_FRAME_BYTES = 1 << 20
 #: UTF-32's before UTF-16's: the little-endian UTF-32 mark begins with UTF-16's.
@@ -27,6 +29,8 @@ async def read_frame(reader: asyncio.StreamReader, limit: int) -> bytes | None:
     A line over ``limit`` bytes is discarded up to its newline and reported as FrameTooLarge, so the connection
     stays usable. The reader must have been created with a buffer limit of at least ``limit`` + 1.
     """
+    import asyncio  # here, not at the top: the blocking client (tetherctl's one-call commands) never loads it
+
     try:
         line = await reader.readuntil(b"\n")
     except asyncio.IncompleteReadError as exc:
@@ -40,6 +44,8 @@ async def read_frame(reader: asyncio.StreamReader, limit: int) -> bytes | None:
 
 
 async def _discard_line(reader: asyncio.StreamReader) -> None:
+    import asyncio
+
     while True:
         try:
             await reader.readuntil(b"\n")
