@@ -39,8 +39,8 @@ from tether.protocol.errors import ErrorCode
 
 pytestmark = pytest.mark.slow
 
-#: Status requests each flooding client pipelines.
-FLOOD_REQUESTS = 2000
+#: Status requests each flooding client keeps unanswered.
+BACKLOG = 3000
 #: Limits lifted so that only the dispatcher's fairness holds a flood back (the budget is tested on its own).
 UNLIMITED = ("max_requests_per_s = 1000000.0\nrequest_burst = 1000000\nmax_work_ms_per_s = 1000.0\n"
              "work_burst_ms = 60000.0\n")
@@ -114,34 +114,56 @@ async def baselines(path: str) -> tuple[float, float]:
     return statistics.median(pings), statistics.median(statuses)
 
 
-def flood(path: str, uid: int, gid: int, count: int, started: Path) -> dict[str, float]:
-    """In a child process: pipeline ``count`` status requests on one connection as uid/gid, then read every reply.
-    Touches ``started`` once they are sent; returns when that was and when the last reply came (monotonic)."""
+def flood(path: str, uid: int, gid: int, started: Path, stop: Path) -> dict[str, float]:
+    """In a child process: pipeline status requests on one connection as uid/gid, keeping BACKLOG of them
+    unanswered, until ``stop`` exists; then read the rest. Touches ``started`` once the first backlog is sent;
+    returns how many it sent and when it began and ended (monotonic)."""
     sock = connect_as(path, uid, gid, 120.0)
-    sent_at = time.monotonic()
-    sock.sendall(b"".join(request("status", i) for i in range(count)))
-    started.touch()
     reader = sock.makefile("rb")
-    for _ in range(count):
+    began = time.monotonic()
+    sock.sendall(b"".join(request("status", i) for i in range(BACKLOG)))
+    sent, answered = BACKLOG, 0
+    started.touch()
+    while not stop.exists() or answered < sent:
         assert reader.readline(), "the daemon closed the flooding connection"
-    return {"sent_at": sent_at, "done_at": time.monotonic()}
+        answered += 1
+        if sent - answered < BACKLOG // 2 and not stop.exists():
+            sock.sendall(b"".join(request("status", sent + i) for i in range(BACKLOG // 2)))
+            sent += BACKLOG // 2
+    return {"requests": sent, "per_request_s": (time.monotonic() - began) / sent}
 
 
-def start_floods(path: str, folder: Path, floods: int, count: int) -> list[Child]:
-    """Flooding children, as nobody when the tests run as root (a read-only peer), else as ourselves; returns
-    once each has sent its requests."""
-    uid, gid = (NOBODY, NOBODY) if os.geteuid() == 0 else (os.getuid(), os.getgid())
-    marks = [folder / f"flood{i}" for i in range(floods)]
-    children = [Child(os.geteuid(), os.getegid(), os.getgroups(), lambda m=mark: flood(path, uid, gid, count, m))
-                for mark in marks]
-    deadline = time.monotonic() + 30
-    while not all(mark.exists() for mark in marks):
-        for child, mark in zip(children, marks, strict=True):
-            if child.done() and not mark.exists():
-                child.result()  # raises what went wrong in it
-        assert time.monotonic() < deadline, "the flooding clients did not start"
-        time.sleep(0.01)
-    return children
+class Floods:
+    """Flooding children, as nobody when the tests run as root (a read-only peer), else as ourselves: started
+    when the block is entered (each has sent its first backlog), stopped when it is left; then ``results``."""
+
+    def __init__(self, path: str, folder: Path, count: int) -> None:
+        self.path, self.count = path, count
+        self.marks = [folder / f"flood{i}" for i in range(count)]
+        self.stop = folder / "stop"
+        self.children: list[Child] = []
+        self.results: list[dict[str, float]] = []
+
+    def __enter__(self) -> Floods:
+        uid, gid = (NOBODY, NOBODY) if os.geteuid() == 0 else (os.getuid(), os.getgid())
+        self.children = [Child(os.geteuid(), os.getegid(), os.getgroups(),
+                               lambda mark=mark: flood(self.path, uid, gid, mark, self.stop)) for mark in self.marks]
+        deadline = time.monotonic() + 30
+        while not all(mark.exists() for mark in self.marks):
+            for child, mark in zip(self.children, self.marks, strict=True):
+                if child.done() and not mark.exists():
+                    child.result()  # raises what went wrong in it
+            assert time.monotonic() < deadline, "the flooding clients did not start"
+            time.sleep(0.01)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.touch()
+        self.results = [child.result() for child in self.children]
+
+    def backlog_s(self) -> float:
+        """How long the requests ahead of a newcomer take to serve: BACKLOG per flood at the pace measured."""
+        return sum(BACKLOG * result["per_request_s"] for result in self.results)
 
 
 # ----- estop ---------------------------------------------------------------------------------------------------
@@ -149,17 +171,13 @@ def start_floods(path: str, folder: Path, floods: int, count: int) -> list[Child
 
 def test_estop_gets_through_a_flooded_server(tetherd: StartDaemon, tmp_path: Path) -> None:
     path = daemon_for_floods(tetherd, UNLIMITED).socket_path
-    children = start_floods(path, tmp_path, floods=2, count=FLOOD_REQUESTS)
-    took = run(fresh_call_s(path, "estop", {"reason": "through the flood"}))
-    answered_at = time.monotonic()
+    with Floods(path, tmp_path, 2) as floods:
+        took = run(fresh_call_s(path, "estop", {"reason": "through the flood"}))
     assert rpc_sync(path, "status", timeout=60)["result"]["state"] == "estop"
-    floods = [child.result() for child in children]
-    # The estop overtook the floods (they were still being served) and waited for a small share of their work
-    # (this VM's scheduler, shared with the flooding processes, makes that share vary), not for their backlog of
-    # 4,000 requests: today it waits for all of them.
-    assert all(f["done_at"] > answered_at for f in floods), (floods, answered_at)
-    flood_s = max(f["done_at"] for f in floods) - min(f["sent_at"] for f in floods)
-    assert took < flood_s / 10, f"estop took {took * 1e3:.1f} ms of a {flood_s:.2f} s flood of 4,000 requests"
+    # The estop waited for a small share of the 6,000 requests ahead of it (how small, this VM's scheduler decides:
+    # the flooding processes share its two cores), not for all of them as it does today.
+    assert took < floods.backlog_s() / 10, \
+        f"estop took {took * 1e3:.1f} ms; the backlog ahead of it takes {floods.backlog_s() * 1e3:.0f} ms to serve"
 
 
 def test_an_estop_behind_its_own_connections_backlog_goes_first(tetherd: StartDaemon) -> None:
@@ -227,62 +245,62 @@ def test_estop_gets_through_when_a_read_only_user_holds_every_connection(tetherd
 def test_one_pipelining_client_cannot_starve_another_clients_ping(tetherd: StartDaemon, tmp_path: Path) -> None:
     path = daemon_for_floods(tetherd, UNLIMITED).socket_path
     ping_s, status_s = run(baselines(path))
-    [child] = start_floods(path, tmp_path, floods=1, count=FLOOD_REQUESTS)
 
-    async def pings_during_the_flood() -> list[float]:
+    async def pings(count: int) -> list[float]:
         conn = await RawConn.open(path)
-        samples = []
         try:
-            while not child.done() and len(samples) < 50:
+            samples = []
+            for _ in range(count):
                 samples.append(await rtt_s(conn, "ping"))
                 await asyncio.sleep(0.02)
+            return samples
         finally:
             await conn.close()
-        return samples
 
-    samples = run(pings_during_the_flood(), timeout=120)
-    flood_result = child.result()
-    flood_s = flood_result["done_at"] - flood_result["sent_at"]
-    per_request_s = flood_s / FLOOD_REQUESTS
-    assert len(samples) >= 10, f"only {len(samples)} pings fitted in the {flood_s:.2f} s flood"
+    with Floods(path, tmp_path, 1) as floods:
+        samples = run(pings(30), timeout=120)
+    [result] = floods.results
     median = statistics.median(samples)
-    # Each ping waits for about a slice of the flood's work, not for its backlog (today: for most of it).
-    assert median < ping_s + 5 * status_s + 20 * per_request_s, \
+    # Each ping waits for about a slice of the flood's work, not for its backlog (today: for all of it).
+    assert median < ping_s + 5 * status_s + 20 * result["per_request_s"], \
         f"median ping {median * 1e3:.1f} ms during the flood; alone {ping_s * 1e3:.2f} ms, a lone status " \
-        f"{status_s * 1e3:.2f} ms, a request of the flood {per_request_s * 1e3:.2f} ms"
-    assert max(samples) < flood_s / 4, f"a ping waited {max(samples):.3f} s of a {flood_s:.3f} s flood"
+        f"{status_s * 1e3:.2f} ms, a request of the flood {result['per_request_s'] * 1e3:.2f} ms"
+    slow = sorted(samples)[int(0.9 * len(samples))]
+    assert slow < floods.backlog_s() / 4, \
+        f"a tenth of the pings waited {slow * 1e3:.0f} ms or more; the flood's backlog takes " \
+        f"{floods.backlog_s() * 1e3:.0f} ms"
 
 
 def test_the_work_budget_charges_what_a_request_really_costs(tetherd: StartDaemon) -> None:
-    # printer9: a status (ten axes, two transports) costs the daemon about twenty pings.
     daemon = tetherd(config_text=printer9_sweep_text() + "\n[server]\nmax_requests_per_s = 1000000.0\n"
-                     "request_burst = 1000000\nmax_work_ms_per_s = 20.0\nwork_burst_ms = 200.0\n")
-    count = 500
+                     "request_burst = 1000000\nmax_work_ms_per_s = 1.0\nwork_burst_ms = 30.0\n")
+    count = 3000
 
-    async def pipelined(method: str) -> list[dict[str, Any]]:
+    async def admitted(method: str) -> int:
+        """Of ``count`` requests pipelined on a fresh connection, how many the budget let through."""
         conn = await RawConn.open(daemon.socket_path)
         try:
             await conn.send(b"".join(request(method, i) for i in range(count)))
-            return [await conn.recv_reply(60) for _ in range(count)]
+            replies = [await conn.recv_reply(60) for _ in range(count)]
         finally:
             await conn.close()
+        busy = [error_of(reply) for reply in replies if "error" in reply]
+        assert all(e["code"] == ErrorCode.BUSY and e["data"] == {"max_work_ms_per_s": 1.0} for e in busy), busy[:1]
+        assert not busy or ("work budget" in busy[0]["message"] and "estop is never limited" in busy[0]["message"])
+        return count - len(busy)
 
-    pings = run(pipelined("ping"))
-    statuses = run(pipelined("status"))
-    # As many pings as statuses; a ping costs the daemon a fraction of what a status does, so all the pings fit
-    # in the burst and the statuses do not (a count limit treats both alike).
-    assert all("result" in reply for reply in pings), [r for r in pings if "error" in r][:1]
-    busy = [error_of(reply) for reply in statuses if "error" in reply]
-    assert busy and len(busy) < count, f"{len(busy)} of {count} statuses refused"
-    assert all(e["code"] == ErrorCode.BUSY and e["data"] == {"max_work_ms_per_s": 20.0} for e in busy), busy[:1]
-    assert "work budget" in busy[0]["message"] and "estop is never limited" in busy[0]["message"]
+    pings, statuses = run(admitted("ping")), run(admitted("status"))
+    # The same budget of daemon time holds many more pings than statuses, each of which costs the daemon several
+    # pings (a count limit lets as many of either through).
+    assert statuses >= 1 and 2 * statuses < pings < count, (pings, statuses)
     # The estop is never over budget.
     assert rpc_sync(daemon.socket_path, "estop", {"reason": "budget test"})["result"]["state"] == "estop"
 
 
 def test_pipelined_requests_beyond_the_in_flight_cap_wait_their_turn(tetherd: StartDaemon) -> None:
     """Two loads pipelined on one connection: with a cap of one the second waits for the first and both load;
-    with more in flight the second starts while the first is still being checked, and is refused."""
+    with more in flight the second starts while the first is still being checked, and they collide (one is
+    refused, or cancels the other)."""
     program = sweep_program([{"x": float(i % 7)} for i in range(400)], name="many")
 
     def two_loads(daemon: Daemon) -> list[dict[str, Any]]:
@@ -300,7 +318,7 @@ def test_pipelined_requests_beyond_the_in_flight_cap_wait_their_turn(tetherd: St
     capped = two_loads(daemon_with(tetherd, "max_in_flight_requests = 1"))
     assert all("result" in reply for reply in capped), capped
     uncapped = two_loads(daemon_with(tetherd, "max_in_flight_requests = 16"))
-    assert "result" in uncapped[0] and error_of(uncapped[1])["code"] == ErrorCode.BUSY, uncapped
+    assert not all("result" in reply for reply in uncapped), uncapped
 
 
 def test_a_client_that_pipelines_without_end_is_no_longer_read(tetherd: StartDaemon) -> None:

@@ -185,7 +185,7 @@ def test_a_batch_of_things_that_are_not_requests_gets_an_error_for_each() -> Non
     assert [(r["id"], r["error"]["code"]) for r in replies] == [(None, ErrorCode.INVALID_REQUEST)] * 3
 
 
-batch_calls = st.lists(st.tuples(st.booleans(), st.sampled_from(["ping", "status", "schema", "nope"])
+batch_calls = st.lists(st.tuples(st.booleans(), st.sampled_from(["ping", "settings.get", "schema", "nope"])
                                  | st.text(max_size=6), st.booleans()), min_size=1, max_size=12)
 
 
@@ -212,7 +212,7 @@ def test_a_batch_gets_one_array_with_a_reply_per_request_and_none_per_notificati
         method = expected[json.dumps(reply["id"])]
         assert ("result" in reply) != ("error" in reply)
         if "result" in reply:
-            assert method in ("ping", "status", "schema")
+            assert method in ("ping", "settings.get", "schema")
         else:
             assert reply["error"]["code"] in (ErrorCode.METHOD_NOT_FOUND, ErrorCode.INVALID_PARAMS), reply
 
