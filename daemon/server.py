@@ -219,8 +219,9 @@ def _size(item: bytes | _Call) -> int:
 
 
 class _Metered:
-    """Awaits a coroutine step by step and adds up how long its steps take: the daemon time it costs, without
-    the time it spends waiting (a worker thread, a device)."""
+    """Awaits a coroutine step by step and adds up the CPU time its steps take on the event loop's thread: what it
+    costs the daemon, without the time it spends waiting (a worker thread, a device) or the time this process is
+    preempted by others (wall time would charge a client for a busy host)."""
 
     def __init__(self, coro: Coroutine[Any, Any, None]) -> None:
         self._coro = coro
@@ -230,13 +231,13 @@ class _Metered:
         sent: Any = None
         thrown: BaseException | None = None
         while True:
-            started = time.perf_counter()
+            started = time.thread_time()
             try:
                 yielded = self._coro.throw(thrown) if thrown is not None else self._coro.send(sent)
             except StopIteration:
                 return
             finally:
-                self.spent_s += time.perf_counter() - started
+                self.spent_s += time.thread_time() - started
             try:
                 sent, thrown = (yield yielded), None
             except BaseException as exc:  # a cancellation, thrown into the task: pass it on
@@ -502,10 +503,10 @@ class Server:
             conn.room.set()
         if isinstance(item, _Call):
             return item
-        started = time.perf_counter()
+        started = time.thread_time()
         first, *rest = _calls(conn, item)
         if conn.work is not None:
-            conn.work.charge(time.perf_counter() - started)
+            conn.work.charge(time.thread_time() - started)
         conn.queue.extendleft(reversed(rest))  # a batch's other calls are next on this connection
         conn.queued_bytes += sum(call.size for call in rest)
         return first

@@ -65,8 +65,9 @@ class ServerSection(Model):
     request_burst: int = Field(2000, ge=1, le=1_000_000, json_schema_extra=LIVE)
     # Back-pressure and fairness (tether.daemon.server): a reload applies to connections already open.
     max_work_ms_per_s: float = Field(200.0, gt=0.0, le=1000.0, json_schema_extra=LIVE,
-                                     description="daemon time one connection's requests may take a second, as "
-                                     "measured, after a burst of work_burst_ms; estop is never limited")
+                                     description="CPU time one connection's requests may take a second on the "
+                                     "event loop, as measured, after a burst of work_burst_ms; estop is never "
+                                     "limited")
     work_burst_ms: float = Field(1000.0, gt=0.0, le=60_000.0, json_schema_extra=LIVE)
     max_in_flight_requests: int = Field(16, ge=1, le=4096, json_schema_extra=LIVE,
                                         description="requests one connection may have running; at the cap tetherd "
