@@ -275,24 +275,28 @@ def test_the_work_budget_charges_what_a_request_really_costs(tetherd: StartDaemo
     daemon = tetherd(config_text=printer9_sweep_text() + "\n[server]\nmax_requests_per_s = 1000000.0\n"
                      "request_burst = 1000000\nmax_work_ms_per_s = 1.0\nwork_burst_ms = 30.0\n")
     count = 3000
+    #: Each of these validates the whole settings file again (printer9's planner built to check it fits the axes).
+    expensive = ("set", {"path": "machine.description", "value": "budget test"})
 
-    async def admitted(method: str) -> int:
-        """Of ``count`` requests pipelined on a fresh connection, how many the budget let through."""
+    async def admitted(method: str, params: dict[str, Any] | None = None, n: int = count) -> int:
+        """Of ``n`` requests pipelined on a fresh connection, how many the budget let through."""
         conn = await RawConn.open(daemon.socket_path)
         try:
-            await conn.send(b"".join(request(method, i) for i in range(count)))
-            replies = [await conn.recv_reply(60) for _ in range(count)]
+            await conn.send(b"".join(request(method, i, params) for i in range(n)))
+            replies = [await conn.recv_reply(60) for _ in range(n)]
         finally:
             await conn.close()
         busy = [error_of(reply) for reply in replies if "error" in reply]
         assert all(e["code"] == ErrorCode.BUSY and e["data"] == {"max_work_ms_per_s": 1.0} for e in busy), busy[:1]
         assert not busy or ("work budget" in busy[0]["message"] and "estop is never limited" in busy[0]["message"])
-        return count - len(busy)
+        return n - len(busy)
 
-    pings, statuses = run(admitted("ping")), run(admitted("status"))
-    # The same budget of daemon time holds many more pings than statuses, each of which costs the daemon several
-    # pings (a count limit lets as many of either through).
-    assert statuses >= 1 and 2 * statuses < pings < count, (pings, statuses)
+    run(admitted("ping", n=50))  # warm: a method's first calls cost more than the rest
+    run(admitted(*expensive, n=5))
+    pings, sets = run(admitted("ping")), run(admitted(*expensive))
+    # The same budget of daemon time holds many more pings than settings changes, each of which costs the daemon
+    # dozens of pings (a count limit lets as many of either through).
+    assert sets >= 1 and 4 * sets < pings < count, (pings, sets)
     # The estop is never over budget.
     assert rpc_sync(daemon.socket_path, "estop", {"reason": "budget test"})["result"]["state"] == "estop"
 
