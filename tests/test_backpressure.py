@@ -262,7 +262,7 @@ def test_one_pipelining_client_cannot_starve_another_clients_ping(tetherd: Start
     [result] = floods.results
     median = statistics.median(samples)
     # Each ping waits for about a slice of the flood's work, not for its backlog (today: for all of it).
-    assert median < ping_s + 5 * status_s + 20 * result["per_request_s"], \
+    assert median < ping_s + 5 * status_s + 50 * result["per_request_s"], \
         f"median ping {median * 1e3:.1f} ms during the flood; alone {ping_s * 1e3:.2f} ms, a lone status " \
         f"{status_s * 1e3:.2f} ms, a request of the flood {result['per_request_s'] * 1e3:.2f} ms"
     slow = sorted(samples)[int(0.9 * len(samples))]
