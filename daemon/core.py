@@ -114,6 +114,8 @@ class Core:
         self._pace(now)
         if now >= self._stats_due:
             self._refresh_figures(now)
+        else:
+            self._loop_figures = {**self._loop_figures, **self.loop.counts()}
         samples = self._samples(now)
         if self.channel.backlog > MAX_BACKLOG_BYTES:
             self._dropped += 1

@@ -195,6 +195,11 @@ class MotionLoop:
             spin_us=min(self._spin_ns, self._period // 2) / 1e3,
         )
 
+    def counts(self) -> dict[str, int]:
+        """The tick counters alone: cheap enough for every tick (stats() sorts for percentiles)."""
+        s = self._stats
+        return {"ticks": s.ticks, "late_ticks": s.late_ticks, "skipped_ticks": s.skipped_ticks}
+
     def reset_stats(self) -> None:
         self._stats.reset()
 

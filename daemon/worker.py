@@ -48,18 +48,19 @@ class PreflightWorker:
         await self.warm()
         child = self._child
         assert child is not None
-        self._busy = asyncio.get_running_loop().create_future()
+        busy = self._busy = asyncio.get_running_loop().create_future()
         try:
             child.channel.send((settings, source))
             try:
                 ok, value = await child.channel.receive()
             except ChannelClosed:
-                if self._busy.cancelled():
+                if busy.cancelled():
                     raise PreflightCancelled("the preflight was cancelled") from None
                 await child.process.wait()
                 raise JobError(f"the preflight process failed: {child.exit_reason()}") from None
         finally:
-            self._busy = None
+            if self._busy is busy:
+                self._busy = None
         if ok:
             assert isinstance(value, Job)
             return value
@@ -71,6 +72,7 @@ class PreflightWorker:
         if self._busy is None or self._child is None:
             return False
         self._busy.cancel()
+        self._busy = None  # a newer load may start at once; the cancelled one ends when it next runs
         self._child.kill()
         self._child = None
         return True

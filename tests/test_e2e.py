@@ -420,7 +420,7 @@ def test_illegal_transitions_name_state_and_allowed_events(tetherd: StartDaemon)
     async def body() -> None:
         async with await Client.connect(daemon.socket_path) as client:
             cases = [("idle", "start", ["load", "estop"]),
-                     ("ready", "pause", ["load", "start", "stop", "estop"]),
+                     ("ready", "pause", ["load", "start", "resume", "stop", "estop"]),
                      ("running", "clear", ["pause", "reverse", "stop", "estop"])]
             for state, event, allowed in cases:
                 if state == "ready":
