@@ -34,6 +34,7 @@ from tether.daemon.transports.base import (
     TransportError,
     WireBudget,
 )
+from tether.daemon.transports.slcan import SlcanBus
 from tether.daemon.transports.units import TurnsMap
 from tether.planners.base import FloatArray
 
@@ -93,6 +94,21 @@ class _Receiver(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         self.transport._fail_bus(f"receive failed: {exc}")
+
+
+class _Notifier(can.Notifier):
+    """Reads every frame waiting at each wake-up, not one (an SLCAN adapter's lines come many to a read). A failed
+    read goes to the listeners once: python-can does that from its reader threads only, and on a bus read through
+    the event loop the error would escape to the loop on every wake-up of an unplugged adapter's descriptor."""
+
+    def _on_message_available(self, bus: can.BusABC) -> None:
+        try:
+            while (msg := bus.recv(0)) is not None:
+                self._on_message_received(msg)
+        except can.CanError as exc:
+            if self._loop is not None:
+                self._loop.remove_reader(bus.fileno())
+            self._on_error(can.CanOperationError(f"{exc} ({exc.__cause__})" if exc.__cause__ else str(exc)))
 
 
 def describe_error_frame(msg: can.Message) -> str:
@@ -167,6 +183,9 @@ class OdriveCanTransport(Transport):
     # ----- lifecycle -------------------------------------------------------------------------------------------
 
     def _open_bus(self) -> can.BusABC:
+        if self.opts.interface == "slcan":  # python-can's, reading faster; no 2 s sleep (on the event loop) after
+            # opening the port, which only adapters that reset when opened need (a CANable does not)
+            return SlcanBus(self.opts.channel, bitrate=self.opts.bitrate, sleep_after_open=0.0)
         return can.Bus(interface=self.opts.interface, channel=self.opts.channel, bitrate=self.opts.bitrate)
 
     async def open(self) -> None:
@@ -197,7 +216,7 @@ class OdriveCanTransport(Transport):
                 raise TransportError(f"{self.name}: cannot write can_log {self.opts.can_log}: {exc.strerror}") from None
             self._logged_before = True
             listeners.append(self._log)
-        self._notifier = can.Notifier(bus, listeners, timeout=NOTIFIER_POLL_S, loop=self._loop)
+        self._notifier = _Notifier(bus, listeners, timeout=NOTIFIER_POLL_S, loop=self._loop)
         try:
             await self._start_nodes()
         except TransportError:
@@ -283,7 +302,10 @@ class OdriveCanTransport(Transport):
             self._notifier.stop(timeout=NOTIFIER_POLL_S * 4)
             self._notifier = None
         if self.bus is not None:
-            self.bus.shutdown()
+            try:
+                self.bus.shutdown()
+            except can.CanError as exc:  # an adapter that went away (slcan) cannot be told to close
+                log.warning("%s: closing %s %s: %s", self.name, self.opts.interface, self.opts.channel, exc)
             self.bus = None
         if self._log is not None:
             self._log.stop()
