@@ -17,7 +17,7 @@ from tether.daemon.logs import setup_logging
 from tether.daemon.server import SocketGroupRefused, SocketInUse, bind_unix_socket, lock_socket_path
 from tether.daemon.service import Service
 from tether.daemon.settings import Settings, SettingsError, load_settings
-from tether.daemon.simulators import SimulatorHost
+from tether.daemon.simulator_process import SimulatorProcess
 from tether.daemon.transports.base import TransportError
 from tether.protocol.client import default_socket_path
 
@@ -105,12 +105,12 @@ def _run(args: argparse.Namespace) -> int:
 
 
 async def _serve(settings: Settings, source: str, sock: socket.socket, sim: bool) -> None:
-    simulators = SimulatorHost() if sim else None
-    if simulators is not None:
-        prepared = await simulators.prepare(settings, source)
-        await simulators.commit(prepared)
-        settings = prepared.settings
+    simulators = SimulatorProcess() if sim else None  # the simulated devices run in a process of their own
     try:
+        if simulators is not None:
+            prepared = await simulators.prepare(settings, source)
+            await simulators.commit(prepared)
+            settings = prepared.settings
         await Service(settings, source, simulators=simulators).run(sock)
     finally:
         if simulators is not None:  # after the service closed its transports: the devices were left idle

@@ -33,7 +33,8 @@ from tether.daemon.programs import checked_program, program_dirs
 from tether.daemon.pubsub import Hub, Source, Subscription, Topics
 from tether.daemon.server import Connection, Route, Server
 from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, with_value
-from tether.daemon.simulators import FaultsResult, InjectParams, InjectResult, SimulatorHost
+from tether.daemon.simulator_process import SimulatorProcess
+from tether.daemon.simulators import FaultsResult, InjectParams, InjectResult
 from tether.daemon.snapshot import JobView, Snapshot
 from tether.daemon.state import TRANSITIONS, Event, IllegalTransition, State
 from tether.daemon.worker import PreflightCancelled, PreflightWorker
@@ -52,7 +53,7 @@ CORE_MIN_LIFE_S = 5.0
 
 
 class Service:
-    def __init__(self, settings: Settings, source: str, *, simulators: SimulatorHost | None = None,
+    def __init__(self, settings: Settings, source: str, *, simulators: SimulatorProcess | None = None,
                  launch_core: Launch = spawn_core) -> None:
         self.settings = settings
         self.simulators = simulators  # --sim: every settings file read later is simulated too
@@ -657,7 +658,7 @@ class Service:
     async def _inject(self, params: BaseModel, conn: Connection) -> InjectResult:
         assert isinstance(params, InjectParams) and self.simulators is not None
         try:
-            detail = self.simulators.inject(params.transport, params.fault, params.address, params.value)
+            detail = await self.simulators.inject(params.transport, params.fault, params.address, params.value)
         except LookupError as exc:
             raise RpcError(ErrorCode.NOT_FOUND, str(exc), {"field": "transport"}) from None
         except ValueError as exc:
@@ -666,7 +667,7 @@ class Service:
 
     async def _faults(self, params: BaseModel, conn: Connection) -> FaultsResult:
         assert self.simulators is not None
-        return FaultsResult(transports=self.simulators.faults())
+        return FaultsResult(transports=await self.simulators.faults())
 
     async def _schema(self, params: BaseModel, conn: Connection) -> m.SchemaResult:
         # Building it takes ~10 ms: once per set of routes, not once per request.

@@ -1,7 +1,11 @@
 """``tetherd --sim``: every transport whose class has a protocol-level simulator (``Transport.simulator``) is
 driven through it, so its real encoders and decoders run against simulated devices; every other transport is
-replaced by the ``sim`` transport. Simulators run inside the daemon, survive reloads that leave their transport
-and axes alone, and stop when the daemon does. ``sim.inject`` makes one show a fault.
+replaced by the ``sim`` transport. Simulators survive reloads that leave their transport and axes alone, and stop
+when the daemon does. ``sim.inject`` makes one show a fault.
+
+``SimulatorHost`` runs them on the event loop it is called on. tetherd runs one in a process of its own
+(``simulator_process``), with ``slcan``: a python-can virtual bus is reachable only inside its process, so each
+is served as an SLCAN adapter on a pty (``sim/slcan.py``) and its transport opens that, as it would a CANable.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from tether.daemon.plugins import transport_class
 from tether.daemon.settings import Settings, SettingsError, TransportSection, simulated
+from tether.daemon.sim.slcan import SlcanBridge
 from tether.daemon.transports.base import Simulator, bound_axes
 
 log = logging.getLogger(__name__)
@@ -24,18 +29,20 @@ class Running:
     key: str  # what the simulator was built from: the transport's section and its axes
     simulator: Simulator
     section: TransportSection  # the transport, pointed at the simulator
+    bridge: SlcanBridge | None = None  # what the transport opens instead of the simulator's virtual bus
 
 
 @dataclass
 class Prepared:
     settings: Settings  # what the daemon runs: simulated transports point at their simulators
     running: dict[str, Running]
-    started: list[Simulator] = field(default_factory=list)  # new in this preparation
+    started: list[Running] = field(default_factory=list)  # new in this preparation
 
 
 class SimulatorHost:
-    def __init__(self) -> None:
+    def __init__(self, *, slcan: bool = False) -> None:
         self.running: dict[str, Running] = {}
+        self.slcan = slcan  # serve python-can virtual buses as SLCAN adapters, for transports in another process
 
     async def prepare(self, settings: Settings, source: str = "--sim") -> Prepared:
         """Start the simulators ``settings`` needs that are not running yet. Nothing running is stopped until
@@ -64,10 +71,18 @@ class SimulatorHost:
                      if axes else None)
         if simulator is None:
             return
-        options = await simulator.start()
-        prepared.started.append(simulator)
-        prepared.running[name] = Running(key, simulator, TransportSection(kind=section.kind,
-                                                                          options=options.model_dump(mode="json")))
+        reached = (await simulator.start()).model_dump(mode="json")
+        bridge = None
+        if self.slcan and reached.get("interface") == "virtual":
+            bridge = SlcanBridge(str(reached["channel"]), int(reached["bitrate"]))
+            try:
+                reached |= {"interface": "slcan", "channel": await bridge.start()}
+            except Exception:
+                await _stop(Running(key, simulator, section, bridge))
+                raise
+        running = Running(key, simulator, TransportSection(kind=section.kind, options=reached), bridge)
+        prepared.started.append(running)
+        prepared.running[name] = running
 
     async def commit(self, prepared: Prepared) -> None:
         """The daemon now runs ``prepared.settings``: stop the simulators it no longer uses."""
@@ -75,16 +90,16 @@ class SimulatorHost:
         old, self.running = self.running, prepared.running
         for running in old.values():
             if id(running.simulator) not in kept:
-                await _stop(running.simulator)
+                await _stop(running)
 
     async def discard(self, prepared: Prepared) -> None:
-        for simulator in prepared.started:
-            await _stop(simulator)
+        for running in prepared.started:
+            await _stop(running)
         prepared.started = []
 
     async def stop(self) -> None:
         for running in self.running.values():
-            await _stop(running.simulator)
+            await _stop(running)
         self.running = {}
 
     def inject(self, transport: str, fault: str, address: int | str | None, value: float | None) -> str:
@@ -100,11 +115,15 @@ class SimulatorHost:
         return {name: dict(running.simulator.FAULTS) for name, running in self.running.items()}
 
 
-async def _stop(simulator: Simulator) -> None:
-    try:
-        await simulator.stop()
-    except Exception:
-        log.exception("stopping simulator %s", type(simulator).__name__)
+async def _stop(running: Running) -> None:
+    """The bridge first: the transport loses the adapter before the simulated devices go."""
+    for part in (running.bridge, running.simulator):
+        if part is None:
+            continue
+        try:
+            await part.stop()
+        except Exception:
+            log.exception("stopping %s", type(part).__name__)
 
 
 # ----- the sim.* methods ---------------------------------------------------------------------------------------

@@ -1,10 +1,18 @@
 """``tetherd --sim``: transports with a protocol simulator run against it, others fall back to ``sim``;
-simulators survive reloads that leave them alone; the wire budget refuses what the link cannot carry."""
+simulators run in a process of their own, reached as devices are (ptys, an SLCAN adapter); they survive reloads
+that leave them alone; the wire budget refuses what the link cannot carry."""
 
 from __future__ import annotations
 
+import asyncio
+import logging
+import os
+import re
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -13,8 +21,10 @@ from tests.gcode_util import SQUARE
 from tests.machine_util import EXAMPLES
 from tether.daemon.machine import Machine, WireBudgetExceeded
 from tether.daemon.settings import Settings, load_settings, parse_settings
+from tether.daemon.simulator_process import SimulatorProcess
 from tether.daemon.simulators import SimulatorHost
 from tether.daemon.state import Event, State
+from tether.daemon.transports.base import LinkState
 from tether.planners.base import JobSource
 from tether.protocol.client import Client
 from tether.protocol.errors import ErrorCode, RpcError
@@ -165,3 +175,184 @@ def test_servo_simulators_need_no_physics_extra() -> None:
             "print('started and stopped')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and done.stdout == "started and stopped\n", done.stderr
+
+
+# ----- the simulator process ---------------------------------------------------------------------------------
+
+
+def winches_channel(settings: Settings) -> str:
+    channel: str = settings.transports["winches"].options["channel"]
+    return channel
+
+
+def test_simulators_run_in_their_own_process_reached_over_slcan() -> None:
+    async def body() -> None:
+        simulators = SimulatorProcess()
+        prepared = await simulators.prepare(mixed())
+        await simulators.commit(prepared)
+        try:
+            assert simulators.pid is not None and simulators.pid != os.getpid()
+            cmdline = Path(f"/proc/{simulators.pid}/cmdline").read_bytes().split(b"\0")
+            assert b"tether.daemon.simulator_process" in cmdline
+            winches = prepared.settings.transports["winches"].options
+            assert (winches["interface"], winches["bitrate"]) == ("slcan", 1_000_000)  # as a CANable is reached
+            assert os.path.realpath(winches["channel"]).startswith("/dev/pts/")
+            assert prepared.settings.transports["lift"].kind == "sim"
+            machine = Machine(prepared.settings)
+            await machine.open()  # the real transport comes up against the nodes in the other process
+            assert machine.slots[0].transport.state is LinkState.ACTIVE
+            assert "axis_error" in (await simulators.faults())["winches"]
+            assert "node 3" in await simulators.inject("winches", "axis_error", 3, None)
+            with pytest.raises(LookupError, match="no simulator for transport 'lift'"):
+                await simulators.inject("lift", "drop", None, None)
+            with pytest.raises(ValueError, match="no fault 'melt'"):
+                await simulators.inject("winches", "melt", None, None)
+            await machine.close()
+        finally:
+            await simulators.stop()
+        assert not simulators.alive() and not os.path.exists(winches["channel"])
+
+    run(body())
+
+
+def test_a_reload_keeps_the_process_and_an_unchanged_simulator() -> None:
+    async def body() -> None:
+        simulators = SimulatorProcess()
+        first = await simulators.prepare(load_settings(PRINTER9_CAN))
+        await simulators.commit(first)
+        pid, channel = simulators.pid, winches_channel(first.settings)
+        try:
+            again = await simulators.prepare(load_settings(PRINTER9_CAN))
+            assert again.settings == first.settings  # the same adapter: a reload sees no change in the transports
+            await simulators.commit(again)
+            changed = load_settings(PRINTER9_CAN).model_dump(mode="json")
+            changed["transports"]["winches"]["options"]["missed_heartbeats"] = 5
+            third = await simulators.prepare(parse_settings(changed))
+            assert winches_channel(third.settings) != channel and os.path.exists(winches_channel(third.settings))
+            await simulators.discard(third)
+            assert not os.path.exists(winches_channel(third.settings)) and os.path.exists(channel)
+            fourth = await simulators.prepare(parse_settings(changed))
+            await simulators.commit(fourth)
+            assert not os.path.exists(channel)  # the old simulator and its adapter went with the commit
+            assert simulators.pid == pid
+        finally:
+            await simulators.stop()
+
+    run(body())
+
+
+def test_a_simulator_process_that_dies_faults_the_link_with_the_reason(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.WARNING)
+
+    async def body() -> None:
+        simulators = SimulatorProcess()
+        prepared = await simulators.prepare(load_settings(PRINTER9_CAN))
+        await simulators.commit(prepared)
+        machine = Machine(prepared.settings)
+        await machine.open()
+        transport = machine.slots[0].transport
+        try:
+            assert simulators.pid is not None
+            os.kill(simulators.pid, signal.SIGKILL)
+            # no tick runs here: the transport notices the adapter gone by reading, as it would a pulled CANable
+            deadline = time.monotonic() + 10.0
+            while transport.state is not LinkState.FAULTED:
+                assert time.monotonic() < deadline, "the link did not fault"
+                await asyncio.sleep(0.01)
+            assert re.fullmatch(r"winches: bus error on slcan \S+ttyCAN: receive failed: .*Input/output error.*",
+                                transport.reason or ""), transport.reason
+            with pytest.raises(LookupError, match=rf"simulator process \(pid {simulators.pid}\) was killed by "
+                                                  r"SIGKILL"):
+                await simulators.inject("winches", "drop", None, None)
+            assert await simulators.faults() == {}
+            await machine.close()
+            # a reload starts a new process, and a machine built on it comes up
+            renewed = await simulators.prepare(load_settings(PRINTER9_CAN))
+            await simulators.commit(renewed)
+            assert winches_channel(renewed.settings) != winches_channel(prepared.settings)
+            machine = Machine(renewed.settings)
+            await machine.open()
+            assert machine.slots[0].transport.state is LinkState.ACTIVE
+            await machine.close()
+        finally:
+            await simulators.stop()
+
+    run(body())
+    messages = [r.getMessage() for r in caplog.records]
+    assert any(re.search(r"simulator process \(pid \d+\) was killed by SIGKILL: every simulated device is gone", m)
+               for m in messages), messages
+    assert not [m for m in messages if "Exception in callback" in m]  # the dead adapter is not read in a loop
+
+
+def test_stopping_kills_a_simulator_process_that_does_not_answer() -> None:
+    async def body() -> None:
+        simulators = SimulatorProcess()
+        await simulators.commit(await simulators.prepare(load_settings(PRINTER9_CAN)))
+        assert simulators.pid is not None and simulators.proc is not None
+        os.kill(simulators.pid, signal.SIGSTOP)  # hung: it neither answers nor handles SIGTERM
+        await simulators.stop()
+        assert simulators.proc.returncode == -signal.SIGKILL
+
+    run(body())
+
+
+def test_the_simulator_process_ends_with_its_daemon(tmp_path: Path) -> None:
+    script = ("import asyncio, pathlib, sys\n"
+              "from tether.daemon.settings import load_settings\n"
+              "from tether.daemon.simulator_process import SimulatorProcess\n"
+              "async def main():\n"
+              "    simulators = SimulatorProcess()\n"
+              f"    prepared = await simulators.prepare(load_settings(pathlib.Path({str(PRINTER9_CAN)!r})))\n"
+              "    await simulators.commit(prepared)\n"
+              "    print(simulators.pid, simulators.folder, flush=True)\n"
+              "    await asyncio.sleep(60)\n"
+              "asyncio.run(main())\n")
+    daemon = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert daemon.stdout is not None
+        pid, folder = daemon.stdout.readline().split()
+        child = int(pid)
+        assert running(child) and os.path.isdir(folder)
+        daemon.kill()  # no chance to stop anything: the child sees EOF and SIGTERM (PR_SET_PDEATHSIG)
+        daemon.wait()
+        deadline = time.monotonic() + 15.0
+        while running(child):
+            assert time.monotonic() < deadline, f"simulator process {child} outlived its daemon"
+            time.sleep(0.05)
+        assert not os.path.exists(folder)  # nor did its ptys' links stay behind
+    finally:
+        daemon.kill()
+        daemon.wait()
+
+
+def running(pid: int) -> bool:
+    """Alive and not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.slow
+def test_tetherd_reports_a_dead_simulator_process_and_a_reload_brings_new_devices(tetherd: StartDaemon) -> None:
+    daemon = tetherd(config=PRINTER9_CAN)
+    [child] = [int(pid) for path in Path(f"/proc/{daemon.pid}/task").glob("*/children")
+               for pid in path.read_text().split()]
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            os.kill(child, signal.SIGKILL)
+            st = await until(lambda: client.call("status"), lambda s: s["state"] == "fault", timeout=10.0,
+                             what="the machine in fault")
+            assert "winches: bus error on slcan" in st["reason"], st["reason"]
+            with pytest.raises(RpcError, match=rf"simulator process \(pid {child}\) was killed by SIGKILL") as info:
+                await client.call("sim.inject", {"transport": "winches", "fault": "drop"})
+            assert info.value.code == ErrorCode.NOT_FOUND
+            await client.call("reload")  # a new simulator process, new devices: the machine is rebuilt on them
+            await until(lambda: client.call("clear"), lambda r: r["state"] == "idle", timeout=10.0,
+                        what="clear to bring the machine back")
+            assert (await client.call("status"))["transports"][0]["state"] == "active"
+        assert re.search(rf"simulator process \(pid {child}\) was killed by SIGKILL", daemon.stderr())
+
+    run(body())

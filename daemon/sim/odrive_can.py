@@ -112,8 +112,8 @@ class OdriveCanSimulator(Simulator):
         "axis_error": "the node reports axis error bits `value` (default MOTOR_FAILED, 0x40) and drops to idle; "
                       "Clear_Errors does not help until the fault is cleared",
         "drop": "a share `value` (default 0.1) of the frames on the bus is lost, both ways",
-        "garble": "a share `value` (default 1) of the frames the nodes send is corrupted on the wire: the host's "
-                  "controller sees error frames",
+        "garble": "a share `value` (default 1) of the frames the nodes send is corrupted on the wire: a socketcan "
+                  "host sees error frames; an SLCAN adapter (tetherd --sim) reports none, the frames are lost",
         "clear": "end the injected faults (errors stay latched on the nodes until Clear_Errors, as on a board)",
     }
 

@@ -93,7 +93,8 @@ FAULTS = [
     ("axis_error", 5, 0x40, r"node 5 \(cable6\) reports axis error 0x00000040 MOTOR_FAILED"),
     # 10 % lost: either a node's estimates fall short over a window, or three heartbeats in a row go missing
     ("drop", None, 0.1, r"of its encoder estimates over|sent no heartbeat for"),
-    ("garble", None, 0.05, "bus error on virtual"),
+    # The simulators are reached over SLCAN (a CANable), which reports no error frames: a garbled frame is lost
+    ("garble", None, 0.3, r"of its encoder estimates over|sent no heartbeat for"),
 ]
 
 
