@@ -84,6 +84,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.socket
 	$(BIN)/python -m bench.wire
 	$(BIN)/python -m bench.cli
+	$(BIN)/python -m bench.slcan
 	$(BIN)/python -m bench.gcode
 	$(BIN)/python -m bench.ik
 	$(BIN)/python -m bench.planners
