@@ -165,9 +165,12 @@ def test_a_host_that_does_not_read_loses_whole_frames_newest_first() -> None:
     sent = 5000  # about 110 kB of lines: more than the pty and the adapter's buffer hold
     with bridge_served() as (bridge, device):
         host = python_can_slcan(bridge.port.path)
+        deadline = time.monotonic() + 10.0
+        while not bridge.adapter.passing:  # the adapter reads the host's open on its own loop
+            assert time.monotonic() < deadline, "the adapter did not open"
+            time.sleep(0.01)
         for k in range(sent):
             device.send(can.Message(arbitration_id=k % 0x800, data=k.to_bytes(4, "big"), is_extended_id=False))
-        deadline = time.monotonic() + 10.0
         while bridge.frames_to_host + bridge.frames_dropped < sent:
             assert time.monotonic() < deadline, "the bridge did not take every frame from the bus"
             time.sleep(0.01)
