@@ -27,6 +27,7 @@ import shutil
 import signal
 import socket
 import struct
+import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from typing import Any
 from tether.daemon.logs import setup_logging
 from tether.daemon.settings import Settings, SettingsError
 from tether.daemon.simulators import Prepared, SimulatorHost
+from tether.daemon.spawn import Process
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +85,7 @@ def describe_exit(pid: int, code: int) -> str:
 
 class SimulatorProcess:
     def __init__(self) -> None:
-        self.proc: asyncio.subprocess.Process | None = None
+        self.proc: Process | None = None
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
         self._watch: asyncio.Task[None] | None = None
@@ -107,12 +109,13 @@ class SimulatorProcess:
         ours, theirs = socket.socketpair()
         level = logging.getLevelName(logging.getLogger("tether").getEffectiveLevel())
         try:
-            self.proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", __name__, "--fd", str(theirs.fileno()), "--parent", str(os.getpid()),
-                "--log-level", level, "--folder", self.folder, pass_fds=(theirs.fileno(),),
-                stdin=asyncio.subprocess.DEVNULL,
+            # subprocess, not the event loop's spawn (uvloop's is refused inside the units' system-call filter).
+            self.proc = Process(subprocess.Popen(
+                [sys.executable, "-m", __name__, "--fd", str(theirs.fileno()), "--parent", str(os.getpid()),
+                 "--log-level", level, "--folder", self.folder], pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL,
                 env={**os.environ, "TMPDIR": self.folder},  # the simulators' ptys and links go in this folder
-                start_new_session=True)  # the terminal's Ctrl-C is the daemon's to handle, not the devices'
+                start_new_session=True))  # the terminal's Ctrl-C is the daemon's to handle, not the devices'
         finally:
             theirs.close()
         self._reader, self._writer = await asyncio.open_unix_connection(sock=ours)
@@ -120,7 +123,7 @@ class SimulatorProcess:
         self._watch = asyncio.get_running_loop().create_task(self._watch_exit(self.proc), name="simulator-process")
         log.info("simulators run in process %d", self.proc.pid)
 
-    async def _watch_exit(self, proc: asyncio.subprocess.Process) -> None:
+    async def _watch_exit(self, proc: Process) -> None:
         code = await proc.wait()
         if self._stopping:
             return
