@@ -95,6 +95,7 @@ class Core:
         self._dropped = 0
         self._still_since: float | None = None
         self._last_started_ns = 0
+        self._links: list[tuple[Any, str | None]] = []
         self._tasks: set[asyncio.Task[None]] = set()
 
     # ----- the tick --------------------------------------------------------------------------------------------
@@ -112,7 +113,9 @@ class Core:
         self._last_started_ns = info.started_ns
         now = time.monotonic()
         self._pace(now)
-        if now >= self._stats_due:
+        links = [(slot.transport.state, slot.transport.reason) for slot in self.machine.slots]
+        if now >= self._stats_due or links != self._links:  # a link that changes shows in the same snapshot
+            self._links = links
             self._refresh_figures(now)
         else:
             self._loop_figures = {**self._loop_figures, **self.loop.counts()}

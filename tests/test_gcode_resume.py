@@ -5,6 +5,7 @@ end with it, and M808 loops run (and resume) like the rest of the program. In-pr
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -324,3 +325,17 @@ def test_an_m808_loop_runs_its_block_and_resumes_inside_it() -> None:
     assert driver.machine.state.state is State.IDLE and driver.machine.state.reason is None
     assert driver.written()[EXTRUDER] == pytest.approx(20.0 - resume_e, abs=1e-6)
     np.testing.assert_allclose(nozzle(rec, slice(-1, None))[0], [-20.0, -20.0, BED_Z_MM + 20.0], atol=1e-3)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda r: r["resume"].update(offset=10**12), "not in its"),
+    (lambda r: r["resume"].update(position=[0.0, 0.0, -700.0, 0.0]), "outside the build volume"),
+    (lambda r: r["resume"].update(position=[float("nan"), 0.0, 300.0, 0.0]), "outside the build volume"),
+])
+def test_a_journal_record_that_does_not_fit_the_job_is_refused_before_anything_moves(
+        edit: Callable[[dict[str, Any]], None], message: str) -> None:
+    program, _ = tower()
+    record = interrupted(program, 3000)
+    edit(record)
+    with pytest.raises(JobError, match=message):
+        restarted(program, record)

@@ -275,6 +275,7 @@ class GcodePlanner(Planner):
                            "load it as a new job instead")
         at = record["resume"]
         x, y, z, e = (float(v) for v in at["position"])
+        self._check_resume_point(job, int(at["offset"]), int(at["line"]), (x, y, z, e))
         start = ResumePoint(int(at["offset"]), int(at["line"]), modal_from_dict(at["modal"]), float(at["feed_mm_s"]),
                             (x, y, z, e))
         self._open(job, start)
@@ -293,6 +294,18 @@ class GcodePlanner(Planner):
         front = (float(extruder["front_mm"]), float(extruder["front_e_mm"])) if "front_mm" in extruder else None
         self._place_extruder(position, front)
         self._start_travel(position)
+
+    def _check_resume_point(self, job: GcodeJob, offset: int, line: int, point: tuple[float, ...]) -> None:
+        """A journal record is checked like a program: where it resumes is in the file and in the build volume."""
+        if not 0 <= offset <= job.size_bytes or line < 1:
+            raise JobError(f"the journal resumes {job.name} at byte {offset}, line {line}: not in its "
+                           f"{job.size_bytes} bytes")
+        volume = self._opts.build_volume
+        xyz = np.array(point[:3])
+        if not (np.all(np.isfinite(point)) and np.all(xyz >= np.array(volume.min_mm) - 1e-6)
+                and np.all(xyz <= np.array(volume.max_mm) + 1e-6)):
+            shown = ", ".join(f"{v:g}" for v in point[:3])
+            raise JobError(f"the journal resumes {job.name} at ({shown}) mm, outside the build volume")
 
     def _place_extruder(self, position: FloatArray, front: tuple[float, float] | None) -> None:
         """E is taken where the extruder axis is (as G92 would): it is never driven to the path's number."""
