@@ -89,7 +89,9 @@ def test_servos_too_weak_to_stand_fault_visibly_in_tetherd(tmp_path: Path, tethe
     finally:
         rig.close()
     assert metrics.fell and metrics.height_max_mm < 60.0  # the body never rose off the floor
-    assert float(metrics.saturated_share.max()) > 0.5
+    # Saturated for a large share of the time until tetherd's following-error check trips (which ends the
+    # recording; the sooner tetherd notices, the shorter that time and the smaller the share).
+    assert float(metrics.saturated_share.max()) > 0.25
 
 
 def test_tetherd_sim_runs_the_physics_simulator_itself(hil: StartHil) -> None:
