@@ -33,6 +33,7 @@ from tether.daemon.settings import Settings
 from tether.daemon.snapshot import JobView, Snapshot
 from tether.daemon.spawn import become_child
 from tether.daemon.state import Event, IllegalTransition, State, allowed_events
+from tether.daemon.transports.base import TransportError
 from tether.planners.base import Job, JobError
 from tether.protocol.errors import ErrorCode, RpcError
 
@@ -413,7 +414,13 @@ async def _main(sock: socket.socket) -> None:
     logging.getLogger("tether").setLevel(settings.logging.level)
     if realtime_priority:
         log.info("real-time core: %s", make_realtime(realtime_priority))
-    await Core(channel, settings, source).run()
+    try:
+        core = Core(channel, settings, source)
+    except TransportError as exc:  # a wrong address or option: tetherd says which and exits, no traceback
+        channel.send(("failed", str(exc)))
+        await channel.drain()
+        return
+    await core.run()
 
 
 def main(argv: list[str] | None = None) -> int:

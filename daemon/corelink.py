@@ -17,6 +17,7 @@ from tether.daemon.channel import ChannelClosed
 from tether.daemon.settings import Settings
 from tether.daemon.snapshot import Snapshot
 from tether.daemon.spawn import Child, ChildProcess
+from tether.daemon.transports.base import TransportError
 from tether.protocol.errors import ErrorCode, RpcError
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,9 @@ class CoreLink:
         self._reader = asyncio.get_running_loop().create_task(self._read(child, ready), name="core-reader")
         try:
             self.latest = await asyncio.wait_for(ready, START_TIMEOUT_S)
+        except TransportError:
+            await child.stop(CLOSE_TIMEOUT_S)
+            raise
         except (TimeoutError, CoreGone):
             child.kill()
             await child.process.wait()
@@ -97,6 +101,8 @@ class CoreLink:
                             future.set_exception(RpcError(ErrorCode(code), text, data))
                 elif kind == "ready" and not ready.done():
                     ready.set_result(message[1])
+                elif kind == "failed" and not ready.done():  # it could not build the machine: the reason says why
+                    ready.set_exception(TransportError(message[1]))
         except ChannelClosed:
             pass
         await child.process.wait()
