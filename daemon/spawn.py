@@ -72,10 +72,6 @@ class Process:
         if not self._exited.done():
             self._popen.kill()
 
-    def terminate(self) -> None:
-        if not self._exited.done():
-            self._popen.terminate()
-
 
 class Child:
     """A child process running ``python -m MODULE FD ...`` and the channel over that socket."""

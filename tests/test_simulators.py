@@ -261,8 +261,8 @@ def test_a_simulator_process_that_dies_faults_the_link_with_the_reason(caplog: p
                 await asyncio.sleep(0.01)
             assert re.fullmatch(r"winches: bus error on slcan \S+ttyCAN: receive failed: .*Input/output error.*",
                                 transport.reason or ""), transport.reason
-            with pytest.raises(LookupError, match=rf"simulator process \(pid {simulators.pid}\) was killed by "
-                                                  r"SIGKILL"):
+            with pytest.raises(LookupError, match=rf"simulator process \(pid {simulators.pid}\) is gone: it was "
+                                                  r"killed by SIGKILL"):
                 await simulators.inject("winches", "drop", None, None)
             assert await simulators.faults() == {}
             await machine.close()
@@ -279,8 +279,8 @@ def test_a_simulator_process_that_dies_faults_the_link_with_the_reason(caplog: p
 
     run(body())
     messages = [r.getMessage() for r in caplog.records]
-    assert any(re.search(r"simulator process \(pid \d+\) was killed by SIGKILL: every simulated device is gone", m)
-               for m in messages), messages
+    assert any(re.search(r"simulator process \(pid \d+\) is gone: it was killed by SIGKILL; every simulated device",
+                         m) for m in messages), messages
     assert not [m for m in messages if "Exception in callback" in m]  # the dead adapter is not read in a loop
 
 
@@ -288,10 +288,10 @@ def test_stopping_kills_a_simulator_process_that_does_not_answer() -> None:
     async def body() -> None:
         simulators = SimulatorProcess()
         await simulators.commit(await simulators.prepare(load_settings(PRINTER9_CAN)))
-        assert simulators.pid is not None and simulators.proc is not None
-        os.kill(simulators.pid, signal.SIGSTOP)  # hung: it neither answers nor handles SIGTERM
+        assert simulators.pid is not None and simulators.child is not None
+        os.kill(simulators.pid, signal.SIGSTOP)  # hung: it answers nothing, and does not read its EOF
         await simulators.stop()
-        assert simulators.proc.returncode == -signal.SIGKILL
+        assert simulators.child.process.returncode == -signal.SIGKILL
 
     run(body())
 
@@ -304,22 +304,20 @@ def test_the_simulator_process_ends_with_its_daemon(tmp_path: Path) -> None:
               "    simulators = SimulatorProcess()\n"
               f"    prepared = await simulators.prepare(load_settings(pathlib.Path({str(PRINTER9_CAN)!r})))\n"
               "    await simulators.commit(prepared)\n"
-              "    print(simulators.pid, simulators.folder, flush=True)\n"
+              "    print(simulators.pid, flush=True)\n"
               "    await asyncio.sleep(60)\n"
               "asyncio.run(main())\n")
     daemon = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
         assert daemon.stdout is not None
-        pid, folder = daemon.stdout.readline().split()
-        child = int(pid)
-        assert running(child) and os.path.isdir(folder)
-        daemon.kill()  # no chance to stop anything: the child sees EOF and SIGTERM (PR_SET_PDEATHSIG)
+        child = int(daemon.stdout.readline())
+        assert running(child)
+        daemon.kill()  # no chance to stop anything: the kernel ends the child (PR_SET_PDEATHSIG)
         daemon.wait()
         deadline = time.monotonic() + 15.0
         while running(child):
             assert time.monotonic() < deadline, f"simulator process {child} outlived its daemon"
             time.sleep(0.05)
-        assert not os.path.exists(folder)  # nor did its ptys' links stay behind
     finally:
         daemon.kill()
         daemon.wait()
@@ -337,8 +335,10 @@ def running(pid: int) -> bool:
 @pytest.mark.slow
 def test_tetherd_reports_a_dead_simulator_process_and_a_reload_brings_new_devices(tetherd: StartDaemon) -> None:
     daemon = tetherd(config=PRINTER9_CAN)
-    [child] = [int(pid) for path in Path(f"/proc/{daemon.pid}/task").glob("*/children")
-               for pid in path.read_text().split()]
+    children = [int(pid) for path in Path(f"/proc/{daemon.pid}/task").glob("*/children")
+                for pid in path.read_text().split()]
+    [child] = [pid for pid in children
+               if b"tether.daemon.simulator_process" in Path(f"/proc/{pid}/cmdline").read_bytes()]
 
     async def body() -> None:
         async with await Client.connect(daemon.socket_path) as client:
@@ -346,13 +346,14 @@ def test_tetherd_reports_a_dead_simulator_process_and_a_reload_brings_new_device
             st = await until(lambda: client.call("status"), lambda s: s["state"] == "fault", timeout=10.0,
                              what="the machine in fault")
             assert "winches: bus error on slcan" in st["reason"], st["reason"]
-            with pytest.raises(RpcError, match=rf"simulator process \(pid {child}\) was killed by SIGKILL") as info:
+            with pytest.raises(RpcError, match=rf"simulator process \(pid {child}\) is gone: it was killed by "
+                                               r"SIGKILL") as info:
                 await client.call("sim.inject", {"transport": "winches", "fault": "drop"})
             assert info.value.code == ErrorCode.NOT_FOUND
             await client.call("reload")  # a new simulator process, new devices: the machine is rebuilt on them
             await until(lambda: client.call("clear"), lambda r: r["state"] == "idle", timeout=10.0,
                         what="clear to bring the machine back")
             assert (await client.call("status"))["transports"][0]["state"] == "active"
-        assert re.search(rf"simulator process \(pid {child}\) was killed by SIGKILL", daemon.stderr())
+        assert re.search(rf"simulator process \(pid {child}\) is gone: it was killed by SIGKILL", daemon.stderr())
 
     run(body())
