@@ -92,6 +92,7 @@ class Core:
         self._stats_due = 0.0
         self._loop_figures: dict[str, Any] = {}
         self._transport_figures: list[dict[str, Any]] = []
+        self._figures_state: State | None = None  # the machine's state when the figures were taken
         self._dropped = 0
         self._still_since: float | None = None
         self._last_started_ns = 0
@@ -112,7 +113,7 @@ class Core:
         self._last_started_ns = info.started_ns
         now = time.monotonic()
         self._pace(now)
-        if now >= self._stats_due:
+        if now >= self._stats_due or self.machine.state.state is not self._figures_state:  # a fault, with its link
             self._refresh_figures(now)
         else:
             self._loop_figures = {**self._loop_figures, **self.loop.counts()}
@@ -124,6 +125,7 @@ class Core:
 
     def _refresh_figures(self, now: float) -> None:
         self._stats_due = now + STATS_PERIOD_S
+        self._figures_state = self.machine.state.state
         self._loop_figures = self.loop.stats().model_dump()
         self._transport_figures = [_transport_figures(slot.transport) for slot in self.machine.slots]
 
