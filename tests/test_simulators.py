@@ -8,6 +8,7 @@ import asyncio
 import logging
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -304,13 +305,14 @@ def test_the_simulator_process_ends_with_its_daemon(tmp_path: Path) -> None:
               "    simulators = SimulatorProcess()\n"
               f"    prepared = await simulators.prepare(load_settings(pathlib.Path({str(PRINTER9_CAN)!r})))\n"
               "    await simulators.commit(prepared)\n"
-              "    print(simulators.pid, flush=True)\n"
+              "    print(simulators.pid, simulators.folder, flush=True)\n"
               "    await asyncio.sleep(60)\n"
               "asyncio.run(main())\n")
     daemon = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
         assert daemon.stdout is not None
-        child = int(daemon.stdout.readline())
+        pid, folder = daemon.stdout.readline().split()
+        child = int(pid)
         assert running(child)
         daemon.kill()  # no chance to stop anything: the kernel ends the child (PR_SET_PDEATHSIG)
         daemon.wait()
@@ -321,6 +323,7 @@ def test_the_simulator_process_ends_with_its_daemon(tmp_path: Path) -> None:
     finally:
         daemon.kill()
         daemon.wait()
+    shutil.rmtree(folder, ignore_errors=True)  # the daemon that would have removed it was killed
 
 
 def running(pid: int) -> bool:
