@@ -53,7 +53,7 @@ test: $(STAMP) firmware-test web
 	$(BIN)/python -m pytest -q
 
 # The end-to-end and hardware-in-loop tests again, with two CPU hogs at nice 0 keeping both cores busy.
-LOADED_TESTS = tests/test_core.py tests/test_e2e.py tests/test_gcode_e2e.py tests/test_gcode_journal.py tests/hil
+LOADED_TESTS = tests/test_core.py tests/test_e2e.py tests/hil/test_relay.py tests/hil/test_can.py
 test-loaded: $(STAMP) web
 	$(BIN)/python -m tests.hogs -n 2 -- $(BIN)/python -m pytest -q -p no:cacheprovider $(LOADED_TESTS)
 

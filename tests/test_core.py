@@ -45,15 +45,19 @@ def test_the_core_runs_in_a_process_of_its_own(tetherd: StartDaemon) -> None:
     assert daemon.child(WORKER) not in (core, daemon.pid)  # preflight runs apart from both
 
 
-def test_a_core_that_crashes_faults_the_machine_says_why_and_keeps_the_job(tetherd: StartDaemon) -> None:
-    daemon = tetherd()
+def test_a_core_that_crashes_faults_the_machine_says_why_and_keeps_the_job(tetherd: StartDaemon,
+                                                                          tmp_path: Path) -> None:
+    from tests.test_gcode_journal import journaled_printer, spiral
+
+    (tmp_path / "spiral.gcode").write_text(spiral()[0], encoding="utf-8")
+    daemon = tetherd(config_text=journaled_printer(tmp_path))
 
     async def body() -> None:
         async with await Client.connect(daemon.socket_path) as client:
-            await client.call("load", {"program": long_program("crash", swings=40), "name": "crash"})
+            await client.call("load", {"path": str(tmp_path / "spiral.gcode")})
             await client.call("start")
-            await asyncio.sleep(1.5)  # long enough for the journal to hold the job's progress
-            assert (await status(client))["state"] == "running"
+            await until(lambda: status(client), lambda s: s["job"]["progress"] > 0.1, timeout=20,
+                        what="the job under way and journaled")
             old = daemon.child(CORE)
             os.kill(old, signal.SIGKILL)
             st = await until(lambda: status(client), lambda s: s["state"] == "fault", timeout=20,
@@ -65,10 +69,13 @@ def test_a_core_that_crashes_faults_the_machine_says_why_and_keeps_the_job(tethe
             await asyncio.sleep(0.3)
             assert [a["feedback"] for a in (await status(client))["axes"]] == first
             # The interrupted job is offered from the journal, as after a power loss.
-            assert st["interrupted"] is not None and "crash" in st["interrupted"]
+            assert st["interrupted"] is not None and "spiral" in st["interrupted"], st["interrupted"]
+            await until(lambda: status(client), lambda s: s["transports"][0]["state"] != "closed", timeout=10,
+                        what="the links up")
             await client.call("clear")
-            await client.call("resume", {"from_journal": True})
-            await wait_state(client, "running")
+            await client.call("resume")
+            st = await wait_state(client, "running")
+            assert st["job"]["progress"] > 0.05  # continued, not from the start
 
     run(body(), timeout=60)
     assert daemon.wait_for_log(r"real-time core stopped: it was killed by SIGKILL")
