@@ -601,12 +601,14 @@ class Service:
 
     async def _load(self, params: BaseModel, conn: Connection) -> m.JobInfo:
         assert isinstance(params, m.LoadParams)
+        name = params.name or (os.path.basename(params.path) if params.path else "inline")
+        # Checked first: a load that is refused (a path outside the folders, a file over the cap) leaves a
+        # preflight under way alone.
+        path = checked_program(params.path, program_dirs(self.settings.server.program_dirs, self.source),
+                               self.settings.server.max_program_bytes) if params.path is not None else None
         if self.preflight.cancel():  # a newer load replaces the one being read
             log.info("load: the preflight under way was cancelled for %s", params.path or "an inline program")
             await asyncio.sleep(0)  # let the cancelled load reply first
-        name = params.name or (os.path.basename(params.path) if params.path else "inline")
-        path = checked_program(params.path, program_dirs(self.settings.server.program_dirs, self.source),
-                               self.settings.server.max_program_bytes) if params.path is not None else None
         view = await self._prepare_and_begin(JobSource(name=name, path=path, text=params.program))
         self._inline = (view.id, params.program, False) if params.program is not None else None
         log.info("loaded %s (%.1f s)", view.name, view.duration_s)
