@@ -57,6 +57,8 @@ READ_AHEAD_WINDOWS = 4
 PREPARE_SAMPLE_HZ = 50.0
 #: Segments read at a time between ticks (a few hundred microseconds of parsing).
 RUNTIME_BATCH_SEGMENTS = 64
+#: How long begin reads ahead (it runs between two ticks in the core): a few ticks at most.
+BEGIN_READ_S = 0.02
 #: Share of each axis' limits used to bring the axes back onto the path after a fault or before a resume.
 APPROACH_SHARE = 0.1
 #: Share of the effector's limits for the way back onto the path after a restart (up, over, down).
@@ -263,7 +265,8 @@ class GcodePlanner(Planner):
     def begin(self, job: Job, position: FloatArray) -> None:
         assert isinstance(job, GcodeJob)
         self._open(job, start_point(self._opts, np.array([*self._effector(position), self._axis_e(position)])))
-        self._read(time.perf_counter() + 0.5)
+        # Only a little here, at the tick boundary in the core: pump reads the rest between ticks.
+        self._read(time.perf_counter() + BEGIN_READ_S)
         # The cables may still hold the last job's trims: the joint-space join takes them off before moving on.
         self._place_extruder(position, None)
         self._join(position)
