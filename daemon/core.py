@@ -237,7 +237,6 @@ class Core:
             "fire": self._fire, "estop": self._estop, "begin": self._begin,
             "speed": self._speed, "restore": self._restore, "topics": self._topics,
             "clear": self._clear, "method": self._method, "apply": self._apply, "fault": self.machine_fault,
-            "snapshot": lambda: self.snapshot(None, time.monotonic(), {}),
         }
 
     def _fire(self, event: Event) -> tuple[State, State]:

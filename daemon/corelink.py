@@ -156,8 +156,3 @@ class CoreLink:
         if self._reader is not None:
             await asyncio.gather(self._reader, return_exceptions=True)
         self._child = None
-
-    def kill(self) -> None:
-        """Kill the core now (tests of what a crash does)."""
-        if self._child is not None:
-            self._child.kill()
