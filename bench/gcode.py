@@ -20,8 +20,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from tests.shared import BENCHY
+
 ROOT = Path(__file__).resolve().parent.parent
-BENCHY = ROOT.parent / "shared" / "fixtures" / "gcode" / "benchy_prusaslicer.gcode"
 CONFIG = ROOT / "examples" / "printer9.toml"
 
 

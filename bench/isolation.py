@@ -35,10 +35,10 @@ from pathlib import Path
 from typing import Any
 
 from bench.common import tree_cpu_s
+from tests.shared import BENCHY
 from tether.protocol.client import Client, ConnectError
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCHY = ROOT.parent / "shared" / "fixtures" / "gcode" / "benchy_prusaslicer.gcode"
 RATE_HZ = 250.0
 PERIOD_S = 1.0 / RATE_HZ
 READ_ONLY_UID = 65534

@@ -24,6 +24,7 @@ import numpy as np
 from bench.common import percentiles
 from tests.e2e_util import HOME_HIGH, HOME_LOW, sweep_program
 from tests.machine_util import printer9, printer9_sweep
+from tests.shared import BENCHY
 from tether.daemon.loop import TickInfo
 from tether.daemon.machine import Machine
 from tether.daemon.settings import Settings, load_settings, parse_settings
@@ -34,7 +35,6 @@ from tether.planners.scene import Scene, directions_in_plane
 from tether.planners.scene_settings import build_scene
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-BENCHY = EXAMPLES.parent.parent / "shared" / "fixtures" / "gcode" / "benchy_prusaslicer.gcode"
 
 
 def _example(name: str, **options: object) -> Settings:

@@ -1,8 +1,9 @@
-"""Where the shared material lives: ``../shared/`` beside the checkout (CI puts it there too)."""
+"""Where the fixture files live: ``tests/fixtures/`` (each with its notice), so a clone alone runs the tests."""
 
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-GCODE = SHARED / "fixtures" / "gcode"
-ODRIVE_DBC = SHARED / "fixtures" / "odrive" / "odrive-cansimple.dbc"
-DEVICES_MD = SHARED / "reference" / "devices.md"
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+GCODE = FIXTURES / "gcode"
+BENCHY = GCODE / "benchy_prusaslicer.gcode"
+ODRIVE_DBC = FIXTURES / "odrive" / "odrive-cansimple.dbc"
+DEVICES_MD = FIXTURES / "reference" / "devices.md"
