@@ -31,7 +31,7 @@ from tether.daemon.loop import MotionLoop, TickInfo
 from tether.daemon.machine import MOTION, Machine, NotAtRest, WireBudgetExceeded, nan_to_none
 from tether.daemon.settings import Settings
 from tether.daemon.snapshot import JobView, Snapshot
-from tether.daemon.spawn import become_child
+from tether.daemon.spawn import become_child, renice
 from tether.daemon.state import Event, IllegalTransition, State, allowed_events
 from tether.daemon.transports.base import TransportError
 from tether.planners.base import Job, JobError
@@ -411,6 +411,7 @@ async def _main(sock: socket.socket) -> None:
     _, settings, source, realtime_priority = await channel.receive()
     assert isinstance(settings, Settings)
     logging.getLogger("tether").setLevel(settings.logging.level)
+    log.info("real-time core: %s", renice(settings.loop.core_nice))
     if realtime_priority:
         log.info("real-time core: %s", make_realtime(realtime_priority))
     try:

@@ -39,6 +39,25 @@ async def spawn_core(settings: Settings) -> ChildProcess:
     return await Child.start("tether.daemon.core", *(("uvloop",) if settings.loop.uvloop else ()))
 
 
+class EarlyLaunch:
+    """A launch that hands out a core spawned ahead of time first (its imports overlap tetherd's start-up), then
+    spawns afresh (a core restarted after a crash)."""
+
+    def __init__(self, child: ChildProcess) -> None:
+        self._early: ChildProcess | None = child
+
+    async def __call__(self, settings: Settings) -> ChildProcess:
+        child, self._early = self._early, None
+        return child if child is not None else await spawn_core(settings)
+
+    async def discard(self) -> None:
+        """End the early core if nothing took it (tetherd failed before it started the core)."""
+        if self._early is not None:
+            self._early.kill()
+            await self._early.process.wait()
+            self._early = None
+
+
 class CoreLink:
     def __init__(self, on_snapshot: Callable[[Snapshot], None], on_exit: Callable[[str], None],
                  launch: Launch = spawn_core) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from tether.daemon.access import group_id
 from tether.daemon.activation import ActivationError, passed_socket
-from tether.daemon.corelink import CoreGone
+from tether.daemon.corelink import CoreGone, EarlyLaunch, spawn_core
 from tether.daemon.logs import setup_logging
 from tether.daemon.server import SocketGroupRefused, SocketInUse, bind_unix_socket, lock_socket_path
 from tether.daemon.service import Service
@@ -105,14 +105,17 @@ def _run(args: argparse.Namespace) -> int:
 
 
 async def _serve(settings: Settings, source: str, sock: socket.socket, sim: bool) -> None:
+    # The core's process starts now, so its imports run while the simulators start; it waits for its settings.
+    early_core = EarlyLaunch(await spawn_core(settings))
     simulators = SimulatorProcess() if sim else None  # the simulated devices run in a process of their own
     try:
         if simulators is not None:
             prepared = await simulators.prepare(settings, source)
             await simulators.commit(prepared)
             settings = prepared.settings
-        await Service(settings, source, simulators=simulators).run(sock)
+        await Service(settings, source, simulators=simulators, launch_core=early_core).run(sock)
     finally:
+        await early_core.discard()
         if simulators is not None:  # after the service closed its transports: the devices were left idle
             await simulators.stop()
 

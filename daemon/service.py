@@ -129,7 +129,6 @@ class Service:
         loop.add_signal_handler(signal.SIGTERM, self._stopping.set)
         loop.add_signal_handler(signal.SIGINT, self._stopping.set)
         await self._start_core()
-        await self.preflight.warm()
         tasks = [loop.create_task(self._keep_journal(), name="journal"),
                  loop.create_task(self._supervise_core(), name="core-supervisor")]
         self.interrupted_error = self.journal.own()  # None, or why another tetherd's journal is left alone
@@ -145,6 +144,9 @@ class Service:
             log.info("tetherd ready: %s, %d axes, %g Hz (core pid %s)", self.settings.machine.name,
                      len(self.settings.axes), self.settings.loop.rate_hz, self.core.pid)
             self.notifier.ready(self._status_line())
+            # Started here, its imports do not compete with the core's start for the CPU (an interrupted job's
+            # preflight above started it already).
+            await self.preflight.warm()
             await self._stopping.wait()
         finally:
             await self._shutdown(tasks)

@@ -29,7 +29,7 @@ from tether.daemon.channel import Channel, ChannelClosed
 from tether.daemon.logs import setup_logging
 from tether.daemon.settings import Settings, SettingsError
 from tether.daemon.simulators import Prepared, SimulatorHost
-from tether.daemon.spawn import Child, become_child
+from tether.daemon.spawn import DEVICE_NICE, Child, become_child, renice
 
 log = logging.getLogger(__name__)
 
@@ -256,8 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     fd, folder = sys.argv[1:] if argv is None else argv
     sock = socket.socket(fileno=int(fd))
     become_child()  # it ends when tetherd says stop, or goes away
+    # The simulators stand for devices with processors of their own: where permitted they run ahead of tetherd's
+    # soft side, as the core does, so that a busy host shows as the host's stall, not as a device's.
+    granted = renice(DEVICE_NICE)
     tempfile.tempdir = folder  # the simulators' ptys' links go where tetherd removes them
     listener = setup_logging("INFO")
+    log.info("simulators run at %s", granted)
     try:
         try:
             import uvloop

@@ -14,6 +14,11 @@ from typing import Protocol
 
 from tether.daemon.channel import Channel
 
+#: Priority lanes by nice value, tetherd's soft side at 0: the preflight worker behind it (raising the value is
+#: always allowed), the simulated devices ahead of it where permitted (as the core, by loop.core_nice).
+PREFLIGHT_NICE = 10
+DEVICE_NICE = -5
+
 
 class ProcessLike(Protocol):
     @property
@@ -48,7 +53,7 @@ class Process:
     def __init__(self, popen: subprocess.Popen[bytes]) -> None:
         self._popen = popen
         self.pid = popen.pid
-        self._exited = asyncio.get_running_loop().create_future()
+        self._exited: asyncio.Future[int] = asyncio.get_running_loop().create_future()
         self._pidfd = os.pidfd_open(popen.pid)
         asyncio.get_running_loop().add_reader(self._pidfd, self._reap)
 
@@ -128,3 +133,13 @@ def become_child() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def renice(value: int) -> str:
+    """Give this process (its calling thread, and threads it starts later) the nice value ``value``; returns what
+    it runs at. Lowering it needs CAP_SYS_NICE or an RLIMIT_NICE that allows it (the unit's LimitNICE=)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, value)
+    except OSError as exc:
+        return f"nice {os.getpriority(os.PRIO_PROCESS, 0)} (nice {value} was refused: {exc.strerror})"
+    return f"nice {value}"

@@ -17,7 +17,7 @@ from tether.daemon.logs import setup_logging
 from tether.daemon.machine import axis_spec
 from tether.daemon.plugins import planner_class
 from tether.daemon.settings import Settings
-from tether.daemon.spawn import Child, become_child
+from tether.daemon.spawn import PREFLIGHT_NICE, Child, become_child, renice
 from tether.planners.base import Job, JobError, JobSource
 
 log = logging.getLogger(__name__)
@@ -115,6 +115,7 @@ async def _serve(sock: socket.socket) -> None:
 def main() -> int:
     sock = socket.socket(fileno=int(sys.argv[1]))
     become_child()
+    renice(PREFLIGHT_NICE)  # raising it is always allowed
     listener = setup_logging("INFO")
     try:
         asyncio.run(_serve(sock))

@@ -165,14 +165,14 @@ class DronePlanner(Planner):
         """Refuse parameters that would ask more of an axis than its limits allow (the limits layer would fault)."""
         ax = self.axes
         x, y, z, yaw = self._pose
-        horizontal_speed = min(ax.max_speed[x], ax.max_speed[y])
-        horizontal_accel = min(ax.max_accel[x], ax.max_accel[y])
+        horizontal_speed = float(min(ax.max_speed[x], ax.max_speed[y]))
+        horizontal_accel = float(min(ax.max_accel[x], ax.max_accel[y]))
         turning = f.speed_mm_s * math.radians(f.yaw_rate_deg_s)  # centripetal, while turning at speed
-        checks = [
-            ("height_mm", f.height_mm, ax.min_pos[z], ax.max_pos[z], ax.names[z]),
-            ("ground_mm", f.ground_mm, ax.min_pos[z], f.height_mm, ax.names[z]),
-            ("climb_mm_s", f.climb_mm_s, 0.0, ax.max_speed[z], ax.names[z]),
-            ("climb_accel_mm_s2", f.climb_accel_mm_s2, 0.0, ax.max_accel[z], ax.names[z]),
+        checks: list[tuple[str, float, float, float, str]] = [
+            ("height_mm", f.height_mm, float(ax.min_pos[z]), float(ax.max_pos[z]), ax.names[z]),
+            ("ground_mm", f.ground_mm, float(ax.min_pos[z]), f.height_mm, ax.names[z]),
+            ("climb_mm_s", f.climb_mm_s, 0.0, float(ax.max_speed[z]), ax.names[z]),
+            ("climb_accel_mm_s2", f.climb_accel_mm_s2, 0.0, float(ax.max_accel[z]), ax.names[z]),
             ("speed_mm_s", f.speed_mm_s, 0.0, horizontal_speed, f"{ax.names[x]}/{ax.names[y]}"),
             ("accel_mm_s2", f.accel_mm_s2 + turning, 0.0, horizontal_accel, f"{ax.names[x]}/{ax.names[y]}"),
             ("yaw_rate_deg_s", f.yaw_rate_deg_s, 0.0, math.degrees(ax.max_speed[yaw]), ax.names[yaw]),

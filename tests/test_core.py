@@ -45,6 +45,25 @@ def test_the_core_runs_in_a_process_of_its_own(tetherd: StartDaemon) -> None:
     assert daemon.child(WORKER) not in (core, daemon.pid)  # preflight runs apart from both
 
 
+def nice_of(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="lowering a nice value needs root (or the unit's LimitNICE=)")
+def test_the_core_runs_ahead_of_the_soft_side_and_the_preflight_behind_it(tetherd: StartDaemon) -> None:
+    """Priority lanes: on a busy host the tick wins the CPU from tetherd's request handling, and a preflight
+    yields to both; a simulated device runs ahead of tetherd as a real one would on its own processor."""
+    daemon = tetherd()
+    assert nice_of(daemon.pid) == 0
+    assert nice_of(daemon.child(CORE)) == -5  # loop.core_nice's default
+    assert nice_of(daemon.child("tether.daemon.simulator_process")) == -5
+    worker = daemon.child(WORKER)  # started after READY: it renices itself once its imports are done
+    deadline = time.monotonic() + 20.0
+    while nice_of(worker) != 10 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert nice_of(worker) == 10
+
+
 def test_a_core_that_crashes_faults_the_machine_says_why_and_keeps_the_job(tetherd: StartDaemon,
                                                                           tmp_path: Path) -> None:
     from tests.test_gcode_journal import journaled_printer, spiral

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 from scipy.optimize import nnls
 
 from tether.planners.base import FloatArray
@@ -109,7 +110,7 @@ class TensionCheck:
             free &= ~out
         return self.solve(point)
 
-    def infeasible(self, points: FloatArray) -> FloatArray:
+    def infeasible(self, points: FloatArray) -> npt.NDArray[np.intp]:
         """Indices of the (k, 3) points where no tension set within the bounds holds the effector."""
         if len(points) == 0:
             return np.empty(0, dtype=int)
