@@ -45,7 +45,7 @@ class LoopSection(Model):
         "auto", json_schema_extra=LIVE,
         description="wake this long before each deadline (at most half a period) and poll the event loop until "
         "it; 'auto' learns it from how late this machine wakes. Costs CPU, keeps serving clients")
-    idle_rate_hz: float = Field(25.0, ge=5.0, le=1000.0, json_schema_extra=LIVE,
+    idle_rate_hz: float = Field(10.0, ge=5.0, le=1000.0, json_schema_extra=LIVE,
                                 description="tick rate while nothing moves (no spin); any command brings back "
                                 "rate_hz at once. Must keep each link's watchdog fed (the relay's watchdog_ms)")
     core_nice: int = Field(-5, ge=-20, le=19, json_schema_extra=RESTART,

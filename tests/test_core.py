@@ -208,7 +208,7 @@ def test_an_idle_machine_rests_and_any_command_wakes_it(tetherd: StartDaemon) ->
         async with await Client.connect(daemon.socket_path) as client:
             st = await until(lambda: status(client), lambda s: s["loop"]["resting"], timeout=10,
                              what="the loop to rest")
-            idle_rate = 25.0  # loop.idle_rate_hz's default
+            idle_rate = 10.0  # loop.idle_rate_hz's default
             assert st["loop"]["period_us"] == pytest.approx(1e6 / idle_rate)
             await client.call("load", {"program": long_program("wake"), "name": "wake"})
             await client.call("start")
