@@ -57,23 +57,30 @@ def run_uvloop(main: Callable[[], object]) -> None:
     asyncio.run(main())  # type: ignore[arg-type]
 
 
-def tree_cpu_s(pid: int) -> float:
-    """CPU seconds used so far by ``pid`` and every process below it (tetherd's core, worker, simulators)."""
+def tree_cpu_s(pid: int, without: str | None = None) -> float:
+    """CPU seconds used so far by ``pid`` and every process below it (tetherd's core, worker, simulators), leaving
+    out the subtree of any process whose command line holds ``without`` (a module name)."""
     children: dict[int, list[int]] = {}
     used: dict[int, float] = {}
+    skipped: set[int] = set()
     tick = os.sysconf("SC_CLK_TCK")
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
         try:
             fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
         children.setdefault(int(fields[1]), []).append(int(entry.name))
         used[int(entry.name)] = (int(fields[11]) + int(fields[12])) / tick
+        if without is not None and without.encode() in argv:
+            skipped.add(int(entry.name))
     total, todo = 0.0, [pid]
     while todo:
         current = todo.pop()
+        if current in skipped:
+            continue
         total += used.get(current, 0.0)
         todo += children.get(current, [])
     return total

@@ -13,7 +13,7 @@ Stressors: (a) load and preflight of the Benchy (89k lines), then print it; (b) 
 status requests, again and again; (c) 20 clients flooding requests; (d) 256 idle connections from a read-only
 peer (uid 65534), then root's e-stop; (e) a 10 GB sparse file loaded; (f) 8 tether-web pages; (g) two
 CPU-bound processes at nice 0, with and without the realtime option. Then the idle line: the CPU of tetherd's
-whole process tree, idle and printing.
+own processes and, apart, of the simulators, idle and printing.
 """
 
 from __future__ import annotations
@@ -273,24 +273,32 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
         rig.close()
 
 
-async def idle_cpu(vase: Path, seconds: float) -> tuple[float, float]:
-    """Share of one core that tetherd's process tree takes, idle and printing the vase."""
+SIMULATORS = "tether.daemon.simulator_process"
+
+
+async def idle_cpu(vase: Path, seconds: float) -> dict[str, tuple[float, float]]:
+    """Share of one core that tetherd's own processes (daemon, core, preflight worker) and, apart, the simulators
+    standing for the devices take, idle and printing the vase."""
     folder = Path(tempfile.mkdtemp(prefix="ti", dir="/tmp"))
     rig = Rig(folder, seconds, False, vase.parent)
     try:
         client = await rig.ready()
-        await asyncio.sleep(1.0)  # past start-up, resting
-        shares = []
+        await asyncio.sleep(3.0)  # past start-up (the preflight worker's imports), resting
+        shares: dict[str, list[float]] = {"tetherd": [], "simulators": []}
         for step in ("idle", "printing"):
             if step == "printing":
                 await client.call("load", {"path": str(vase)}, timeout=60)
                 await client.call("start")
                 await asyncio.sleep(0.5)
-            before, t0 = tree_cpu_s(rig.process.pid), time.monotonic()
+            pid = rig.process.pid
+            all_before, own_before, t0 = tree_cpu_s(pid), tree_cpu_s(pid, SIMULATORS), time.monotonic()
             await asyncio.sleep(seconds)
-            shares.append((tree_cpu_s(rig.process.pid) - before) / (time.monotonic() - t0))
+            elapsed = time.monotonic() - t0
+            own = tree_cpu_s(pid, SIMULATORS) - own_before
+            shares["tetherd"].append(own / elapsed)
+            shares["simulators"].append((tree_cpu_s(pid) - all_before - own) / elapsed)
         await client.close()
-        return shares[0], shares[1]
+        return {name: (idle, printing) for name, (idle, printing) in shares.items()}
     finally:
         rig.close()
 
@@ -321,9 +329,10 @@ async def main(seconds: float, smoke: bool) -> None:
         print(f"{row['name']:<32}{row['missed']:>7}{row['late']:>6}{row['p99']:>6.0f}%{row['max']:>7.0f}%"
               f"{row['faults']:>7}{row['estop']:>6.2f} t   |{peer['skipped']:>12}{peer['late']:>6}"
               f"{peer['p99_us'] / (PERIOD_S * 1e4):>6.0f}%{peer['max_us'] / (PERIOD_S * 1e4):>7.0f}%")
-    idle, printing = await idle_cpu(vase, 2.0 if smoke else 5.0)
-    print(f"tetherd's processes (daemon, core, preflight worker, simulators): idle {idle:.1%} of a core, "
-          f"printing {printing:.1%}")
+    cpu = await idle_cpu(vase, 2.0 if smoke else 5.0)
+    (idle, printing), (sim_idle, sim_printing) = cpu["tetherd"], cpu["simulators"]
+    print(f"tetherd (daemon, core, preflight worker): idle {idle:.1%} of a core, printing {printing:.1%}; "
+          f"the simulators standing for the devices: idle {sim_idle:.1%}, printing {sim_printing:.1%}")
 
 
 if __name__ == "__main__":

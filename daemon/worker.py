@@ -80,8 +80,10 @@ class PreflightWorker:
     async def close(self) -> None:
         self.cancel()
         if self._child is not None:
-            self._child.channel.close()  # EOF: the worker exits by itself
-            await self._child.stop(1.0)
+            # It holds nothing worth finishing; waiting for it to see EOF would wait out its imports if it is
+            # still starting (seconds, at nice 10 on a busy host).
+            self._child.kill()
+            await self._child.process.wait()
             self._child = None
 
 
