@@ -6,8 +6,8 @@ For each stressor in turn, a fresh tetherd --sim prints on the simulated printer
 runs; root's e-stop ends the phase. The peer, in the same run and under the same stressor, is a bare loop: an
 asyncio.sleep loop at 250 Hz in a process of its own, timed against the same absolute deadlines. For both: ticks
 missed (deadlines skipped, or for the bare loop more than a period late), late ticks (a quarter period or more),
-p99 and max lateness as a share of the period. For tetherd also link faults and the e-stop's latency in ticks
-(request written to reply read, over the period).
+p99 and max lateness as a share of the period. For tetherd also link faults and the e-stop's latency in ticks, from
+connecting to the drives cut (the core's own stamp) and to the reply read, over the period.
 
 Stressors: (a) load and preflight of the Benchy (89k lines), then print it; (b) one client pipelining 2,000
 status requests, again and again; (c) 20 clients flooding requests; (d) 256 idle connections from a read-only
@@ -250,10 +250,11 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
         await client.call("load", {"path": str(program)}, timeout=120)
         await client.call("start")
         await stress
-        sent = time.perf_counter()  # as `tetherctl estop` does: a connection of its own
+        sent = time.monotonic()  # as `tetherctl estop` does: a connection of its own
         async with await Client.connect(rig.path) as root:
             estop = await root.call("estop", {"reason": "bench"}, timeout=10)
-        estop_ticks = (time.perf_counter() - sent) / PERIOD_S
+            replied = time.monotonic()
+        stopped = estop["state"] == "estop"
         status = await client.call("status")
         await client.close()
         held = getattr(rig, "held_by", None)
@@ -265,7 +266,10 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
         loop = status["loop"]
         return {"name": phase.name, "missed": loop["skipped_ticks"], "late": loop["late_ticks"],
                 "p99": loop["lateness_p99_us"] / (PERIOD_S * 1e4), "max": loop["lateness_max_us"] / (PERIOD_S * 1e4),
-                "faults": rig.faults(), "estop": estop_ticks if estop["state"] == "estop" else float("nan"),
+                "faults": rig.faults(),
+                # From connecting to the drives cut (the core's clock is this host's), and to the reply.
+                "estop": (estop["cut_at_s"] - sent) / PERIOD_S if stopped else float("nan"),
+                "reply": (replied - sent) / PERIOD_S if stopped else float("nan"),
                 "peer": peer}
     finally:
         if bare.poll() is None:
@@ -321,13 +325,14 @@ async def main(seconds: float, smoke: bool) -> None:
     if smoke:
         phases = [PHASES[0], PHASES[2]]
     print(f"printer9 --sim at {RATE_HZ:g} Hz, {seconds:g} s a phase; peer: a bare asyncio.sleep loop in the same run")
-    print(f"{'stressor':<32}{'missed':>7}{'late':>6}{'p99':>7}{'max':>8}{'faults':>7}{'e-stop':>8}   |"
+    print(f"{'stressor':<32}{'missed':>7}{'late':>6}{'p99':>7}{'max':>8}{'faults':>7}{'e-stop':>8}{'reply':>8}   |"
           f"{'peer missed':>12}{'late':>6}{'p99':>7}{'max':>8}")
     for phase in phases:
         row = await run_phase(phase, seconds, vase)
         peer = row["peer"]
         print(f"{row['name']:<32}{row['missed']:>7}{row['late']:>6}{row['p99']:>6.0f}%{row['max']:>7.0f}%"
-              f"{row['faults']:>7}{row['estop']:>6.2f} t   |{peer['skipped']:>12}{peer['late']:>6}"
+              f"{row['faults']:>7}{row['estop']:>6.2f} t{row['reply']:>6.2f} t   |"
+              f"{peer['skipped']:>12}{peer['late']:>6}"
               f"{peer['p99_us'] / (PERIOD_S * 1e4):>6.0f}%{peer['max_us'] / (PERIOD_S * 1e4):>7.0f}%")
     cpu = await idle_cpu(vase, 2.0 if smoke else 5.0)
     (idle, printing), (sim_idle, sim_printing) = cpu["tetherd"], cpu["simulators"]

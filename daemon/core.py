@@ -253,9 +253,10 @@ class Core:
         self.machine.fault(reason)
         return self.machine.state.state
 
-    def _estop(self, reason: str) -> tuple[State, State]:
+    def _estop(self, reason: str) -> tuple[State, State, float]:
         previous = self.machine.state.state
-        return previous, self.machine.estop(reason)
+        state = self.machine.estop(reason)
+        return previous, state, time.monotonic()  # the transports have their e-stop: the drives are cut
 
     def _begin(self, job: Job) -> JobView:
         machine = self.machine

@@ -572,10 +572,10 @@ class Service:
         self._changed()
         return m.TransitionResult(state=state, previous=previous)
 
-    async def _estop(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
+    async def _estop(self, params: BaseModel, conn: Connection) -> m.EstopResult:
         assert isinstance(params, m.EstopParams)
-        previous, state = await self._core_call("estop", params.reason)
-        return m.TransitionResult(state=state, previous=previous)
+        previous, state, cut_at_s = await self._core_call("estop", params.reason)
+        return m.EstopResult(state=state, previous=previous, cut_at_s=cut_at_s)
 
     async def _clear(self, params: BaseModel, conn: Connection) -> m.TransitionResult:
         previous, state = await self._core_call("clear")

@@ -59,6 +59,11 @@ class TransitionResult(Result):
     previous: State = Field(description="the state before the event")
 
 
+class EstopResult(TransitionResult):
+    cut_at_s: float = Field(description="when the core cut the drives, on the host's CLOCK_MONOTONIC (Python's "
+                            "time.monotonic()): a client on the same host measures the e-stop's latency with it")
+
+
 class EstopParams(Message):
     reason: str = Field("estop requested", max_length=500)
 
@@ -262,7 +267,7 @@ METHODS: dict[str, MethodSpec] = {
     "resume": MethodSpec(ResumeParams, TransitionResult, "control", SUMMARIES["resume"]),
     "reverse": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["reverse"]),
     "stop": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["stop"]),
-    "estop": MethodSpec(EstopParams, TransitionResult, "control", SUMMARIES["estop"]),
+    "estop": MethodSpec(EstopParams, EstopResult, "control", SUMMARIES["estop"]),
     "clear": MethodSpec(NoParams, TransitionResult, "control", SUMMARIES["clear"]),
     "set": MethodSpec(SetParams, SetResult, "control", SUMMARIES["set"]),
     "settings.get": MethodSpec(NoParams, SettingsGetResult, "read", SUMMARIES["settings.get"]),

@@ -17,6 +17,7 @@ import itertools
 import os
 import tempfile
 import threading
+import time
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -200,7 +201,7 @@ class StubServer:
 
     async def _estop(self, connection: _Connection, request: Reply) -> list[Reply]:
         previous, self.state = self.state, "estop"
-        return [_reply(request["id"], {"state": "estop", "previous": previous})]
+        return [_reply(request["id"], {"state": "estop", "previous": previous, "cut_at_s": time.monotonic()})]
 
     async def _set(self, connection: _Connection, request: Reply) -> list[Reply]:
         params = request["params"]

@@ -568,7 +568,11 @@ def test_estop_freezes_setpoints_and_clear_keeps_the_job(tetherd: StartDaemon) -
             st = await running_with_progress(client, 0.05)
             assert any(velocities(st)), "the job should be moving when the e-stop comes"
 
+            sent = time.monotonic()
             reply = await client.call("estop", {"reason": "operator pressed the button"})
+            replied = time.monotonic()
+            # The reply says when the core cut the drives, on this host's monotonic clock: after the request left.
+            assert sent <= reply.pop("cut_at_s") <= replied
             assert reply == {"state": "estop", "previous": "running"}
             held = await held_still(client)
             st = held[-1]
