@@ -48,7 +48,7 @@ class LoopSection(Model):
     idle_rate_hz: float = Field(10.0, ge=5.0, le=1000.0, json_schema_extra=LIVE,
                                 description="tick rate while nothing moves (no spin); any command brings back "
                                 "rate_hz at once. Must keep each link's watchdog fed (the relay's watchdog_ms)")
-    core_nice: int = Field(-5, ge=-20, le=19, json_schema_extra=RESTART,
+    core_nice: int = Field(-10, ge=-20, le=19, json_schema_extra=RESTART,
                            description="nice value of the real-time core's process where permitted (root, "
                            "CAP_SYS_NICE or the unit's LimitNICE=): below tetherd's 0 and the preflight worker's 10, "
                            "the tick wins the CPU from the soft side; refused, it stays at 0")

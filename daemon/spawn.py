@@ -15,7 +15,7 @@ from typing import Protocol
 from tether.daemon.channel import Channel
 
 #: Priority lanes by nice value, tetherd's soft side at 0: the preflight worker behind it (raising the value is
-#: always allowed), the simulated devices ahead of it where permitted (as the core, by loop.core_nice).
+#: always allowed), the simulated devices ahead of it where permitted, behind the core (loop.core_nice, -10).
 PREFLIGHT_NICE = 10
 DEVICE_NICE = -5
 

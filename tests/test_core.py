@@ -55,7 +55,7 @@ def test_the_core_runs_ahead_of_the_soft_side_and_the_preflight_behind_it(tether
     yields to both; a simulated device runs ahead of tetherd as a real one would on its own processor."""
     daemon = tetherd()
     assert nice_of(daemon.pid) == 0
-    assert nice_of(daemon.child(CORE)) == -5  # loop.core_nice's default
+    assert nice_of(daemon.child(CORE)) == -10  # loop.core_nice's default
     assert nice_of(daemon.child("tether.daemon.simulator_process")) == -5
     worker = daemon.child(WORKER)  # started after READY: it renices itself once its imports are done
     deadline = time.monotonic() + 20.0
