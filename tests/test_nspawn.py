@@ -94,14 +94,22 @@ class Container:
         return dict(reply["result"])
 
     def wait_status(self, what: str, done: Callable[[dict[str, Any]], bool], timeout: float = 30) -> dict[str, Any]:
+        seen: list[dict[str, Any]] = []
+
+        def check() -> bool:
+            seen.append(self.status())
+            return done(seen[-1])
+
+        self.wait_for(what, check, timeout,
+                      lambda: f"last status: state {seen[-1]['state']}, job {seen[-1].get('job')}")
+        return seen[-1]
+
+    def wait_for(self, what: str, done: Callable[[], bool], timeout: float = 30,
+                 detail: Callable[[], str] = lambda: "") -> None:
         deadline = time.monotonic() + timeout
-        while True:
-            status = self.status()
-            if done(status):
-                return status
+        while not done():
             if time.monotonic() > deadline:
-                pytest.fail(f"waited {timeout:g} s for {what}; last status: state {status['state']}, job "
-                            f"{status.get('job')}\n{self.journal()}")
+                pytest.fail(f"waited {timeout:g} s for {what}; {detail()}\n{self.journal()}")
             time.sleep(0.1)
 
     def edit(self, path: str, replacements: dict[str, str]) -> None:
@@ -114,6 +122,9 @@ class Container:
             file.seek(0)
             file.truncate()
             file.write(text)
+
+    def nice(self, pid: str) -> int:
+        return int(self.sh(f"cat /proc/{pid}/stat").stdout.rsplit(")", 1)[1].split()[16])
 
     def unit(self, name: str, *props: str) -> dict[str, str]:
         shown = self.sh(f"systemctl show {name} " + " ".join(f"-p {p}" for p in props)).stdout
@@ -163,9 +174,10 @@ def booted(root: Path, log: Path) -> Iterator[Container]:
                                capture_output=True, text=True, check=True).stdout.strip())
     argv = ["systemd-nspawn", "--quiet", "--register=no", f"--machine=tether-test-{uuid.uuid4().hex[:8]}",
             f"--directory={root}", "--private-network", f"--bind-ro={REPO}:{SRC}", f"--bind-ro={deps}:{DEPS}",
-            # A controller's systemd may raise these limits for the realtime drop-in; nspawn's own PID 1 may
-            # not (it lacks CAP_SYS_RESOURCE), so the container starts with them.
-            "--rlimit=RTPRIO=50", "--rlimit=MEMLOCK=infinity"]
+            # A controller's systemd may raise these limits for the unit's LimitNICE= and the realtime drop-in;
+            # nspawn's own PID 1 may not (it lacks CAP_SYS_RESOURCE), so the container starts with what nspawn
+            # could give it (where nspawn itself lacks CAP_SYS_RESOURCE, the limits stay as they were).
+            "--rlimit=NICE=30", "--rlimit=RTPRIO=50", "--rlimit=MEMLOCK=infinity"]
     if not Path("/run/systemd/system").is_dir():  # no systemd on the host to ask for a scope: stay in ours
         argv.append("--keep-unit")
     # basic.target: sockets, timers and paths, none of the host's services (they would only cost time).
@@ -266,6 +278,19 @@ def test_the_installed_service_runs_restarts_and_resumes_a_job(container: Contai
     status = json.loads(c.tetherctl("--json", "status").stdout)  # the first connection starts tetherd.service
     assert status["machine"] == "printer9" and status["state"] == "idle"
     assert c.unit("tetherd.service", "ActiveState")["ActiveState"] == "active"
+    # The priority lanes hold inside the unit's sandbox (setpriority is let through its filter): the preflight
+    # worker behind the soft side, and the core ahead of it where the manager could grant the unit's LimitNICE=
+    # (a controller's systemd can; one in a container without CAP_SYS_RESOURCE cannot, and the core says so).
+    daemon = c.sh("systemctl show -p MainPID --value tetherd.service").stdout.strip()
+    assert c.nice(daemon) == 0
+    worker = c.sh(f"pgrep -P {daemon} -f 'tether.daemon.worker'").stdout.split()[0]
+    c.wait_for("the preflight worker to lower its priority", lambda: c.nice(worker) == 10)
+    core = c.sh(f"pgrep -P {daemon} -f 'tether.daemon.core'").stdout.split()[0]
+    if c.sh(f"cat /proc/{daemon}/limits").stdout.count("Max nice priority         30"):
+        assert c.nice(core) == -10, c.journal()
+    else:
+        assert c.nice(core) == 0
+        assert "real-time core: nice 0 (nice -10 was refused: Permission denied)" in c.journal()
 
     # A short job from examples/, written by alice into the programs folder.
     c.sh(f"{VENV}/bin/python {SRC}/examples/vase.py /var/lib/tether/programs/vase.gcode --height-mm 0.3 "
