@@ -22,6 +22,21 @@ class ChannelClosed(Exception):
     """The process at the other end went away."""
 
 
+def receive_before_loop(sock: socket.socket) -> Any:
+    """The first message, read on the blocking socket before any event loop runs (the core's settings choose
+    its event loop); the channel made over ``sock`` afterwards reads on from the next message."""
+    def exactly(size: int) -> bytes:
+        data = sock.recv(size, socket.MSG_WAITALL)
+        if len(data) < size:
+            raise ChannelClosed("the other process closed the channel")
+        return data
+
+    (size,) = _HEADER.unpack(exactly(_HEADER.size))
+    if size > MAX_MESSAGE_BYTES:
+        raise ChannelClosed(f"a message of {size} bytes is over the channel's limit")
+    return pickle.loads(exactly(size))
+
+
 class Channel:
     def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._reader = reader

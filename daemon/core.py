@@ -25,7 +25,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from tether.daemon.channel import Channel, ChannelClosed
+from tether.daemon.channel import Channel, ChannelClosed, receive_before_loop
 from tether.daemon.logs import setup_logging
 from tether.daemon.loop import MotionLoop, TickInfo
 from tether.daemon.machine import MOTION, Machine, NotAtRest, WireBudgetExceeded, nan_to_none
@@ -407,14 +407,8 @@ def make_realtime(priority: int) -> str:
     return ", ".join(granted)
 
 
-async def _main(sock: socket.socket) -> None:
+async def _main(sock: socket.socket, settings: Settings, source: str) -> None:
     channel = await Channel.over(sock)
-    _, settings, source, realtime_priority = await channel.receive()
-    assert isinstance(settings, Settings)
-    logging.getLogger("tether").setLevel(settings.logging.level)
-    log.info("real-time core: %s", renice(settings.loop.core_nice))
-    if realtime_priority:
-        log.info("real-time core: %s", make_realtime(realtime_priority))
     try:
         core = Core(channel, settings, source)
     except TransportError as exc:  # a wrong address or option: tetherd says which and exits, no traceback
@@ -430,12 +424,22 @@ def main(argv: list[str] | None = None) -> int:
     become_child()  # it ends when tetherd says close, or goes away
     listener = setup_logging("INFO")
     try:
-        if args[1:] == ["uvloop"]:
+        # tetherd starts this process before it has read its settings: they come first, and choose the loop.
+        _, settings, source, realtime_priority = receive_before_loop(sock)
+        assert isinstance(settings, Settings)
+        logging.getLogger("tether").setLevel(settings.logging.level)
+        log.info("real-time core: %s", renice(settings.loop.core_nice))
+        if realtime_priority:
+            log.info("real-time core: %s", make_realtime(realtime_priority))
+        if settings.loop.uvloop:
             import uvloop
 
-            uvloop.run(_main(sock))
+            uvloop.run(_main(sock, settings, source))
         else:
-            asyncio.run(_main(sock))
+            asyncio.run(_main(sock, settings, source))
+    except ChannelClosed:
+        log.info("tetherd went away before the core started")
+        return 1
     except Exception:
         log.exception("the real-time core failed")
         return 1

@@ -16,7 +16,7 @@ from typing import Any
 from tether.daemon.channel import ChannelClosed
 from tether.daemon.settings import Settings
 from tether.daemon.snapshot import Snapshot
-from tether.daemon.spawn import Child, ChildProcess
+from tether.daemon.spawn import CORE_MODULE, Child, ChildProcess, Spawned
 from tether.daemon.transports.base import TransportError
 from tether.protocol.errors import ErrorCode, RpcError
 
@@ -36,25 +36,24 @@ Launch = Callable[[Settings], Awaitable[ChildProcess]]
 
 
 async def spawn_core(settings: Settings) -> ChildProcess:
-    return await Child.start("tether.daemon.core", *(("uvloop",) if settings.loop.uvloop else ()))
+    return await Child.start(CORE_MODULE)
 
 
 class EarlyLaunch:
-    """A launch that hands out a core spawned ahead of time first (its imports overlap tetherd's start-up), then
+    """A launch that hands out the core spawned first thing (its imports overlap tetherd's start-up), then
     spawns afresh (a core restarted after a crash)."""
 
-    def __init__(self, child: ChildProcess) -> None:
-        self._early: ChildProcess | None = child
+    def __init__(self, spawned: Spawned | None) -> None:
+        self._early = spawned
 
     async def __call__(self, settings: Settings) -> ChildProcess:
-        child, self._early = self._early, None
-        return child if child is not None else await spawn_core(settings)
+        early, self._early = self._early, None
+        return await early.attach() if early is not None else await spawn_core(settings)
 
-    async def discard(self) -> None:
+    def discard(self) -> None:
         """End the early core if nothing took it (tetherd failed before it started the core)."""
         if self._early is not None:
             self._early.kill()
-            await self._early.process.wait()
             self._early = None
 
 

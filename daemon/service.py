@@ -54,7 +54,7 @@ CORE_MIN_LIFE_S = 5.0
 
 class Service:
     def __init__(self, settings: Settings, source: str, *, simulators: SimulatorProcess | None = None,
-                 launch_core: Launch = spawn_core) -> None:
+                 launch_core: Launch = spawn_core, preflight: PreflightWorker | None = None) -> None:
         self.settings = settings
         self.simulators = simulators  # --sim: every settings file read later is simulated too
         self.source = source
@@ -62,7 +62,7 @@ class Service:
         self.last_error: str | None = None
         self.started = time.monotonic()
         self.core = CoreLink(self._on_snapshot, self._on_core_exit, launch_core)
-        self.preflight = PreflightWorker()
+        self.preflight = preflight or PreflightWorker()
         self.loading = False
         self.planner = _shadow_planner(settings)  # the planner's methods and topics, for routes and schema
         self.topics = self._topics()
@@ -129,6 +129,7 @@ class Service:
         loop.add_signal_handler(signal.SIGTERM, self._stopping.set)
         loop.add_signal_handler(signal.SIGINT, self._stopping.set)
         await self._start_core()
+        await self.preflight.warm()
         tasks = [loop.create_task(self._keep_journal(), name="journal"),
                  loop.create_task(self._supervise_core(), name="core-supervisor")]
         self.interrupted_error = self.journal.own()  # None, or why another tetherd's journal is left alone
@@ -144,9 +145,6 @@ class Service:
             log.info("tetherd ready: %s, %d axes, %g Hz (core pid %s)", self.settings.machine.name,
                      len(self.settings.axes), self.settings.loop.rate_hz, self.core.pid)
             self.notifier.ready(self._status_line())
-            # Started here, its imports do not compete with the core's start for the CPU (an interrupted job's
-            # preflight above started it already).
-            await self.preflight.warm()
             await self._stopping.wait()
         finally:
             await self._shutdown(tasks)

@@ -50,7 +50,7 @@ class LoopSection(Model):
                                 "rate_hz at once. Must keep each link's watchdog fed (the relay's watchdog_ms)")
     core_nice: int = Field(-10, ge=-20, le=19, json_schema_extra=RESTART,
                            description="nice value of the real-time core's process where permitted (root, "
-                           "CAP_SYS_NICE or the unit's LimitNICE=): below tetherd's 0 and the preflight worker's 10, "
+                           "CAP_SYS_NICE or the unit's LimitNICE=): below tetherd's 0 and the preflight worker's 5, "
                            "the tick wins the CPU from the soft side; refused, it stays at 0")
     realtime_priority: int = Field(0, ge=0, le=99, json_schema_extra=RESTART,
                                    description="run the real-time core SCHED_FIFO at this priority with its memory "

@@ -29,7 +29,7 @@ from tether.daemon.channel import Channel, ChannelClosed
 from tether.daemon.logs import setup_logging
 from tether.daemon.settings import Settings, SettingsError
 from tether.daemon.simulators import Prepared, SimulatorHost
-from tether.daemon.spawn import DEVICE_NICE, Child, become_child, renice
+from tether.daemon.spawn import DEVICE_NICE, SIMULATOR_MODULE, Child, Spawned, become_child
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,9 @@ class RemotePrepared:
 
 
 class SimulatorProcess:
-    def __init__(self) -> None:
+    def __init__(self, early: tuple[Spawned, str] | None = None) -> None:
+        """``early``: the process tetherd started first thing, and its folder, to use before starting one."""
+        self._early = early
         self.child: Child | None = None
         self.folder: str | None = None  # the child's temporary files (its ptys' links): removed once it ended
         self._watch: asyncio.Task[None] | None = None
@@ -73,11 +75,17 @@ class SimulatorProcess:
         if self.child is not None:
             log.warning("starting a new simulator process (%s)", self._gone or "the last one was stopped")
             self._cleanup()
-        self.folder = tempfile.mkdtemp(prefix="tether-sim-")
-        self.child = await Child.start(__name__, self.folder)
+        # The simulators stand for devices with processors of their own: where permitted they run ahead of
+        # tetherd's soft side (DEVICE_NICE), behind the core, so that a busy host shows as the host's stall.
+        if self._early is not None:
+            (spawned, self.folder), self._early = self._early, None
+        else:
+            self.folder = tempfile.mkdtemp(prefix="tether-sim-")
+            spawned = Spawned(SIMULATOR_MODULE, self.folder, nice=DEVICE_NICE)
+        self.child = await spawned.attach()
         self._gone, self._stopping = None, False
         self._watch = asyncio.get_running_loop().create_task(self._watch_exit(self.child), name="simulator-process")
-        log.info("simulators run in process %d", self.child.pid)
+        log.info("simulators run in process %d at %s", self.child.pid, spawned.niced)
 
     async def _watch_exit(self, child: Child) -> None:
         await child.process.wait()
@@ -256,12 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     fd, folder = sys.argv[1:] if argv is None else argv
     sock = socket.socket(fileno=int(fd))
     become_child()  # it ends when tetherd says stop, or goes away
-    # The simulators stand for devices with processors of their own: where permitted they run ahead of tetherd's
-    # soft side, as the core does, so that a busy host shows as the host's stall, not as a device's.
-    granted = renice(DEVICE_NICE)
     tempfile.tempdir = folder  # the simulators' ptys' links go where tetherd removes them
     listener = setup_logging("INFO")
-    log.info("simulators run at %s", granted)
     try:
         try:
             import uvloop

@@ -17,7 +17,7 @@ from tether.daemon.logs import setup_logging
 from tether.daemon.machine import axis_spec
 from tether.daemon.plugins import planner_class
 from tether.daemon.settings import Settings
-from tether.daemon.spawn import PREFLIGHT_NICE, Child, become_child, renice
+from tether.daemon.spawn import PREFLIGHT_NICE, WORKER_MODULE, Child, Spawned, become_child
 from tether.planners.base import Job, JobError, JobSource
 
 log = logging.getLogger(__name__)
@@ -28,14 +28,19 @@ class PreflightCancelled(Exception):
 
 
 class PreflightWorker:
-    def __init__(self) -> None:
+    def __init__(self, early: Spawned | None = None) -> None:
+        """``early``: the worker tetherd started first thing, to use before starting one."""
+        self._early = early
         self._child: Child | None = None
         self._busy: asyncio.Future[Job] | None = None
 
     async def warm(self) -> None:
-        """Start the worker ahead of the first load, so that load does not wait for its imports."""
+        """Start the worker ahead of the first load, so that load does not wait for its imports. It runs at
+        PREFLIGHT_NICE from its first instruction: behind the soft side, far behind the core."""
         if self._child is None or self._child.process.returncode is not None:
-            self._child = await Child.start("tether.daemon.worker")
+            early, self._early = self._early, None
+            spawned = early if early is not None else Spawned(WORKER_MODULE, nice=PREFLIGHT_NICE)
+            self._child = await spawned.attach()
 
     @property
     def busy(self) -> bool:
@@ -81,7 +86,7 @@ class PreflightWorker:
         self.cancel()
         if self._child is not None:
             # It holds nothing worth finishing; waiting for it to see EOF would wait out its imports if it is
-            # still starting (seconds, at nice 10 on a busy host).
+            # still starting (seconds, at nice 5 on a busy host).
             self._child.kill()
             await self._child.process.wait()
             self._child = None
@@ -117,7 +122,6 @@ async def _serve(sock: socket.socket) -> None:
 def main() -> int:
     sock = socket.socket(fileno=int(sys.argv[1]))
     become_child()
-    renice(PREFLIGHT_NICE)  # raising it is always allowed
     listener = setup_logging("INFO")
     try:
         asyncio.run(_serve(sock))

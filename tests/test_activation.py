@@ -164,6 +164,7 @@ def test_a_socket_group_the_daemon_may_not_give_its_socket_to_exits_2_and_leaves
 
 def _main_as_nobody(argv: list[str]) -> tuple[int, str]:
     """tetherd's main in a forked child, as nobody when the tests run as root; its exit code and stderr."""
+    import tether.daemon.tetherd  # noqa: F401 (main imports it late; nobody may not read this Python's modules)
     from tether.daemon.main import main
 
     read, write = os.pipe()

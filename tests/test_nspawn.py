@@ -284,7 +284,7 @@ def test_the_installed_service_runs_restarts_and_resumes_a_job(container: Contai
     daemon = c.sh("systemctl show -p MainPID --value tetherd.service").stdout.strip()
     assert c.nice(daemon) == 0
     worker = c.sh(f"pgrep -P {daemon} -f 'tether.daemon.worker'").stdout.split()[0]
-    c.wait_for("the preflight worker to lower its priority", lambda: c.nice(worker) == 10)
+    c.wait_for("the preflight worker to lower its priority", lambda: c.nice(worker) == 5)
     core = c.sh(f"pgrep -P {daemon} -f 'tether.daemon.core'").stdout.split()[0]
     if c.sh(f"cat /proc/{daemon}/limits").stdout.count("Max nice priority         30"):
         assert c.nice(core) == -10, c.journal()
