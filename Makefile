@@ -5,13 +5,13 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOCKET ?= $(CURDIR)/.demo/tether.sock
 
-.PHONY: web demo demo-can demo-spider demo-lidar demo-drone test test-loaded bench bench-smoke lint clean firmware-test firmware install fuzz check-units
+.PHONY: web demo demo-can demo-spider demo-lidar demo-drone test test-loaded bench bench-smoke lint docs clean firmware-test firmware install fuzz check-units
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
-	$(BIN)/python -m pip install --quiet -e '.[test,dev,bench,plot,physics,web,browser]'
+	$(BIN)/python -m pip install --quiet -e '.[test,dev,docs,bench,plot,physics,web,browser]'
 	touch $(STAMP)
 
 DEMO = $(BIN)/python examples/demo.py --socket $(SOCKET) --web
@@ -106,6 +106,14 @@ lint: $(STAMP)
 	mkdir -p $(TYPECHECK)/tether
 	for pkg in daemon protocol planners web; do ln -sfn $(CURDIR)/$$pkg $(TYPECHECK)/tether/$$pkg; done
 	MYPYPATH=$(TYPECHECK) $(BIN)/mypy $(MODULES)
+
+# The site into build/site. The reference pages are generated from the code (docs/generate.py): regenerated here,
+# and one that differs from what is committed fails the target (then commit what it wrote).
+docs: $(STAMP)
+	$(BIN)/python -m docs.generate
+	@if git rev-parse --git-dir >/dev/null 2>&1 && [ -n "$$(git status --porcelain -- docs/reference)" ]; then \
+		git status --short -- docs/reference; echo "make docs: the generated pages above differ from the committed ones: commit them"; exit 1; fi
+	$(BIN)/mkdocs build --strict
 
 clean:
 	rm -rf $(VENV) build *.egg-info .demo .pytest_cache .mypy_cache .ruff_cache web/frontend/node_modules

@@ -23,7 +23,7 @@ from tether.daemon.state import (
     transition_table_markdown,
 )
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+STATE_PAGE = Path(__file__).resolve().parent.parent / "docs" / "state-machine.md"
 
 
 def test_every_state_can_estop_and_every_latched_state_only_leaves_by_clear() -> None:
@@ -55,8 +55,8 @@ def test_clear_keeps_a_loaded_job_and_the_first_reason_wins() -> None:
     assert machine.reason is None
 
 
-def test_readme_prints_the_table_from_code() -> None:
-    text = README.read_text(encoding="utf-8")
+def test_the_docs_print_the_table_from_code() -> None:
+    text = STATE_PAGE.read_text(encoding="utf-8")
     assert transition_table_markdown() in text
 
 
