@@ -136,8 +136,9 @@ class ServerSection(Model):
 
 
 class JournalSection(Model):
-    path: str | None = Field(None, description="the job journal file (default: $STATE_DIRECTORY/journal, else "
-                                                "$XDG_STATE_HOME/tether/journal)", json_schema_extra=RESTART)
+    path: str | None = Field(None, json_schema_extra=RESTART,
+                             description="the job journal file (default: $STATE_DIRECTORY/<machine>.journal, else "
+                             "$XDG_STATE_HOME/tether/<machine>.journal)")
     interval_s: float = Field(0.2, gt=0.0, le=60.0, description="how often a running job's progress is written "
                               "(and at once on every state change)", json_schema_extra=LIVE)
 

@@ -174,7 +174,10 @@ def _number(value: Any) -> str:
 
 
 def _cell(text: str) -> str:
-    return text.replace("|", "\\|").replace("\n", " ").strip()
+    """Text for a table cell: one line, pipes escaped, and outside code spans no ``<`` that Markdown would take
+    for an HTML tag (``<machine>.journal``)."""
+    parts = text.replace("|", "\\|").replace("\n", " ").strip().split("`")
+    return "`".join(part if i % 2 else part.replace("<", "&lt;") for i, part in enumerate(parts))
 
 
 def render(schema: Schema, path: str, level: int, applies: Callable[[Schema], str] | None = None,

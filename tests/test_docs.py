@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from functools import cache
 from pathlib import Path
 
 from docs.generate import PAGES, stale_pages
@@ -49,6 +50,7 @@ def _defines(path: Path, name: str) -> bool:
         re.search(rf"^\s*from\s+\S+\s+import\s+[^\n]*\b{re.escape(name)}\b", source, re.M) is not None
 
 
+@cache
 def _homes(cls: str) -> list[Path]:
     """The modules that define class ``cls``."""
     return [path for package in PACKAGES for path in (ROOT / package).rglob("*.py")
