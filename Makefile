@@ -99,13 +99,14 @@ bench-smoke: $(STAMP)
 	$(BIN)/python -m bench.cli --smoke
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
+# docs.generate (the reference pages' generator) is checked with the packages it reads.
 TYPECHECK := build/typecheck
 MODULES = $(shell find daemon protocol planners web -name '*.py' | sed 's|\.py$$||; s|/__init__$$||; s|/|.|g; s|^|-m tether.|')
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	mkdir -p $(TYPECHECK)/tether
 	for pkg in daemon protocol planners web; do ln -sfn $(CURDIR)/$$pkg $(TYPECHECK)/tether/$$pkg; done
-	MYPYPATH=$(TYPECHECK) $(BIN)/mypy $(MODULES)
+	MYPYPATH=$(TYPECHECK) $(BIN)/mypy $(MODULES) -m docs.generate
 
 # The site into build/site. The reference pages are generated from the code (docs/generate.py): regenerated here,
 # and one that differs from what is committed fails the target (then commit what it wrote).
