@@ -125,10 +125,13 @@ class Walker:
         below: list[tuple[str, str, Schema, str | None]] = []  # path, label, schema, inherited
         for name, prop in node.get("properties", {}).items():
             child = f"{path}.{name}" if path else name
-            objects = [m for m in self.members(prop) if self.is_object(m)]
-            values = self.resolve(prop).get("additionalProperties")
-            entries = [m for m in self.members(values) if self.is_object(m)] if isinstance(values, dict) else []
+            members = self.members(prop)
+            objects = [m for m in members if self.is_object(m)]
+            resolved = self.resolve(prop)
+            values, items = resolved.get("additionalProperties"), resolved.get("items")
             if objects:
+                if any(m.get("type") == "null" for m in members):  # an optional table: say that it may be null
+                    leaves.append((name, prop, name in required))
                 for member in objects:
                     tag = f" ({self._tag(member)})" if len(objects) > 1 else ""
                     below.append((child, child + tag, member, inherited))
@@ -136,9 +139,12 @@ class Walker:
             leaves.append((name, prop, name in required))
             # Below a table of entries (axes.NAME) a reload compares each entry whole, as the table's field.
             mark = inherited or (self.applies(prop) if self.applies else None)
-            for member in entries:
-                tag = f" ({self._tag(member)})" if len(entries) > 1 else ""
-                below.append((f"{child}.NAME", f"{child}.NAME{tag}", member, mark))
+            for key, inner in (("NAME", values), ("[]", items)):
+                entries = [m for m in self.members(inner) if self.is_object(m)] if isinstance(inner, dict) else []
+                at = f"{child}.{key}" if key == "NAME" else child + key
+                for member in entries:
+                    tag = f" ({self._tag(member)})" if len(entries) > 1 else ""
+                    below.append((at, at + tag, member, mark))
         yield Section(label, node, leaves, inherited)
         for child, child_label, member, mark in below:
             yield from self.sections(member, child, child_label, mark)
