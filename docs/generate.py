@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tomllib
 from collections.abc import Callable, Iterator
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -31,9 +32,6 @@ from tether.protocol.messages import METHODS, MethodSpec, NoParams, schema_of
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
-#: A settings file per planner that has methods of its own: the planner is built from it (as tetherd does for its
-#: routes) to list them.
-PLANNER_EXAMPLES = {"gcode": "printer9.toml", "gait": "spider.toml", "drone": "drone.toml", "lidar": "lidar.toml"}
 #: The methods tetherd adds under --sim (daemon/service.py); their summaries live there, beside the routes.
 SIM_METHODS = {
     "sim.inject": MethodSpec(InjectParams, InjectResult, "control", "make a simulated device show a fault (--sim)"),
@@ -259,15 +257,28 @@ def settings_page() -> str:
 # ----- the protocol reference ------------------------------------------------------------------------------------
 
 
-def planner_methods() -> dict[str, dict[str, MethodSpec]]:
-    """Each planner's own methods, from a planner built on its example machine (as tetherd builds one)."""
-    found: dict[str, dict[str, MethodSpec]] = {}
-    for kind, example in PLANNER_EXAMPLES.items():
-        settings = load_settings(ROOT / "examples" / example)
-        cls = planner_class(kind)
+def planner_example(kind: str) -> Path | None:
+    """The first example settings file (by name) whose planner is ``kind``."""
+    for path in sorted((ROOT / "examples").glob("*.toml")):
+        if tomllib.loads(path.read_text(encoding="utf-8")).get("planner", {}).get("kind") == kind:
+            return path
+    return None
+
+
+def planner_methods() -> dict[str, dict[str, MethodSpec] | None]:
+    """Each planner's own methods, from a planner built on its example machine as tetherd builds one (None: no
+    example settings to build it from)."""
+    found: dict[str, dict[str, MethodSpec] | None] = {}
+    for ep in sorted(entry_points(group=PLANNER_GROUP), key=lambda e: e.name):
+        example = planner_example(ep.name)
+        if example is None:
+            found[ep.name] = None
+            continue
+        settings = load_settings(example)
+        cls = planner_class(ep.name)
         planner = cls(cls.Options.model_validate(settings.planner.options), axis_spec(settings))
-        found[kind] = {name: MethodSpec(m.params, m.result, m.access, m.summary)
-                       for name, m in planner.methods().items()}
+        found[ep.name] = {name: MethodSpec(m.params, m.result, m.access, m.summary)
+                          for name, m in planner.methods().items()}
     return found
 
 
@@ -306,8 +317,12 @@ def protocol_page() -> str:
     lines += ["## Planner methods", "",
               "A planner adds methods of its own to a tetherd that runs it (they appear in `call schema`).", ""]
     for kind, methods in planner_methods().items():
-        table = schema_of(methods).model_dump(mode="json")["methods"]
         lines += [f"### Planner `{kind}`", ""]
+        if not methods:
+            lines += ["No methods of its own." if methods is not None else
+                      "No example settings in `examples/` to build it from: its methods are not listed.", ""]
+            continue
+        table = schema_of(methods).model_dump(mode="json")["methods"]
         for name, spec in table.items():
             lines += ["#" + line if line.startswith("### ") else line for line in _method(name, spec)]
     lines += ["## Simulator methods", "", "Only under `tetherd --sim` (see [Simulators](../transports/simulators.md)).",
