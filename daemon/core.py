@@ -179,7 +179,8 @@ class Core:
             feedback_velocity=nan_to_none(machine.feedback.velocity), job=self._job,
             progress=planner.progress() if job is not None else (0.0, 0.0, 0.0),
             speed_factor=planner.speed_factor, planner=planner.snapshot(), loop=self._loop_figures,
-            transports=self._transport_figures, rate_hz=machine.rate_hz, dropped=self._dropped, samples=samples)
+            transports=self._transport_figures, rate_hz=machine.rate_hz, dropped=self._dropped, samples=samples,
+            requested=None if machine.requested is None or info is None else machine.requested.tolist())
 
     # ----- commands --------------------------------------------------------------------------------------------
 

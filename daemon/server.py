@@ -291,6 +291,8 @@ class Server:
         self._dispatching = False
         self._cost_s: dict[str, float] = {}  # predicted cost of a request, by method
         self._sweeper: asyncio.Task[None] | None = None
+        #: Told of every control command once handled: (method, params, peer uid, peer pid, refusal or None).
+        self.on_command: Callable[[str, dict[str, Any], int, int, str | None], None] | None = None
 
     def access_from(self, server: ServerSection) -> None:
         """Take the access policy and the limits from the settings (at start and on every reload); connections
@@ -577,6 +579,20 @@ class Server:
         method = message["method"]
         if method != "estop":
             self._within_budget(conn)
+        route = self.routes.get(method)
+        if route is None or route.spec.access != "control" or self.on_command is None:
+            return await self._run_route(conn, method, message)
+        raw = message.get("params")
+        params = raw if isinstance(raw, dict) else {}
+        try:
+            result = await self._run_route(conn, method, message)
+        except RpcError as exc:
+            self.on_command(method, params, conn.peer.uid, conn.peer.pid, exc.message)
+            raise
+        self.on_command(method, params, conn.peer.uid, conn.peer.pid, None)
+        return result
+
+    async def _run_route(self, conn: Connection, method: str, message: dict[str, Any]) -> Any:
         if method in self.routes:  # before params: a refusal says only that
             self._authorize(conn, method, self.routes[method].spec.access)
         route, params = self._validate(message)

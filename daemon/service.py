@@ -31,6 +31,7 @@ from tether.daemon.notify import Notifier, Watchdog, watchdog_interval_ns
 from tether.daemon.plugins import planner_class
 from tether.daemon.programs import checked_program, program_dirs
 from tether.daemon.pubsub import Hub, Source, Subscription, Topics
+from tether.daemon.recorder import Recorder
 from tether.daemon.server import Connection, Route, Server
 from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, with_value
 from tether.daemon.simulator_process import SimulatorProcess
@@ -71,6 +72,8 @@ class Service:
         self.server = Server(self.routes, max_frame_bytes=settings.server.max_frame_bytes,
                              max_connections=settings.server.max_connections)
         self.server.access_from(settings.server)
+        self.recorder = Recorder(settings)
+        self.server.on_command = self.recorder.command
         self._reload_lock = asyncio.Lock()
         self._stopping = asyncio.Event()
         self._core_failed: asyncio.Future[str] | None = None
@@ -99,7 +102,8 @@ class Service:
         return latest
 
     def _on_snapshot(self, snap: Snapshot) -> None:
-        """Every tick's snapshot, as it arrives: subscriptions, the journal, systemd."""
+        """Every tick's snapshot, as it arrives: the recorder, subscriptions, the journal, systemd."""
+        self.recorder.offer(snap)
         self.hub.after_tick()
         if snap.state is not self._journal_state:  # every state change is journaled at once
             self._journal_state = snap.state
@@ -128,6 +132,7 @@ class Service:
         loop = asyncio.get_running_loop()
         loop.add_signal_handler(signal.SIGTERM, self._stopping.set)
         loop.add_signal_handler(signal.SIGINT, self._stopping.set)
+        self.recorder.start()
         await self._start_core()
         await self.preflight.warm()
         tasks = [loop.create_task(self._keep_journal(), name="journal"),
@@ -167,6 +172,7 @@ class Service:
         self._core_failed = asyncio.get_running_loop().create_future()
         await self.core.start(self.settings, self.source)
         self._core_started = time.monotonic()
+        self._send_topic_periods()  # the recorder's, whoever subscribes
 
     async def _supervise_core(self) -> None:
         """A core that dies is reported and started again in fault (the devices' own watchdogs have stopped the
@@ -207,6 +213,7 @@ class Service:
         await asyncio.gather(*tasks, return_exceptions=True)
         await self.preflight.close()
         await self.core.close()
+        await asyncio.to_thread(self.recorder.close)
         self.journal.release()
         keepalive.cancel()
         self.notifier.close()
@@ -365,6 +372,10 @@ class Service:
             for name in sub.names:
                 if name in planner_topics:
                     periods[name] = min(periods.get(name, math.inf), sub.period_s)
+        recorded = self.recorder.planner_period_s()
+        if recorded is not None:
+            for name in planner_topics:
+                periods[name] = min(periods.get(name, math.inf), recorded)
         wanted_hz = max((1.0 / sub.period_s for sub in self.hub.subscriptions), default=0.0)
         if self.core.latest is not None:
             self.core.tell("topics", periods, wanted_hz)
@@ -445,6 +456,7 @@ class Service:
         if rebuild:
             self.planner = _shadow_planner(new)
             self.server.routes = self.routes = self._routes()
+        self.recorder.configure(new)
         logging.getLogger("tether").setLevel(new.logging.level)
         if new.machine.name != self.settings.machine.name or new.journal.path != self.settings.journal.path:
             # Idle (checked above): no job's record is left behind. The new name's journal is owned afresh.
@@ -455,6 +467,7 @@ class Service:
         self.server.max_connections = new.server.max_connections
         self.server.access_from(new.server)
         self.settings = new
+        self._send_topic_periods()  # a new planner's topics, a new recording rate
         self._changed()
         return [p for p, _ in changes], [p for p, flags in changes if flags.get("restart")]
 

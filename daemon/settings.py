@@ -138,6 +138,41 @@ class JournalSection(Model):
                               "(and at once on every state change)", json_schema_extra=LIVE)
 
 
+class RecorderSection(Model):
+    """The flight recorder: every job, and a rolling buffer of the last minutes outside jobs, as MCAP files."""
+
+    enabled: bool = Field(True, json_schema_extra=RESTART)
+    path: str | None = Field(None, description="the recordings folder (default: recordings/ beside the journal)",
+                             json_schema_extra=RESTART)
+    buffer_minutes: float = Field(10.0, gt=0.0, le=24 * 60.0, json_schema_extra=LIVE,
+                                  description="outside jobs, how much of the recent past is kept")
+    segment_s: float = Field(60.0, ge=1.0, le=3600.0, json_schema_extra=LIVE,
+                             description="outside jobs, the length of one buffer file")
+    max_file_mb: float = Field(512.0, ge=1.0, le=1 << 20, json_schema_extra=LIVE,
+                               description="a job's file is continued in a new part beyond this size")
+    max_total_mb: float = Field(4096.0, ge=1.0, le=1 << 24, json_schema_extra=LIVE,
+                                description="the oldest recordings are deleted beyond this total")
+    keep_days: float = Field(30.0, gt=0.0, le=36500.0, json_schema_extra=LIVE,
+                             description="job recordings older than this are deleted")
+    flush_s: float = Field(1.0, ge=0.05, le=60.0, json_schema_extra=LIVE,
+                           description="how often the file is flushed: what a crash or kill -9 can lose at most")
+    planner_rate_hz: float = Field(25.0, gt=0.0, le=1000.0, json_schema_extra=LIVE,
+                                   description="how often the planner's topics (nozzle, feet, scan) are recorded")
+    queue_ticks: int = Field(5000, ge=100, le=1_000_000, json_schema_extra=RESTART,
+                             description="snapshots waiting for the writer beyond which they are dropped (counted)")
+
+
+class FoxgloveSection(Model):
+    """The live Foxglove WebSocket server: the recorder's channels, read-only."""
+
+    enabled: bool = Field(False, json_schema_extra=RESTART)
+    host: str = Field("127.0.0.1", description="the address to listen on (localhost: this machine only)",
+                      json_schema_extra=RESTART)
+    port: int = Field(8765, ge=0, le=65535, description="0: any free port (logged)", json_schema_extra=RESTART)
+    rate_hz: float = Field(30.0, gt=0.0, le=1000.0, json_schema_extra=LIVE,
+                           description="how often joint states and the scene are sent live")
+
+
 class LoggingSection(Model):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", json_schema_extra=LIVE)
 
@@ -302,6 +337,8 @@ class Settings(Model):
     server: ServerSection = ServerSection()
     logging: LoggingSection = LoggingSection()
     journal: JournalSection = JournalSection()
+    recorder: RecorderSection = RecorderSection()
+    foxglove: FoxgloveSection = FoxgloveSection()
     planner: PlannerSection = PlannerSection()
     transports: dict[str, TransportSection] = Field(
         default_factory=lambda: {"sim": TransportSection(kind="sim")})

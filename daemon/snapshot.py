@@ -43,3 +43,6 @@ class Snapshot:
     rate_hz: float  # the loop rate a moving machine runs at
     dropped: int = 0  # snapshots the core could not hand over (tetherd was not reading)
     samples: dict[str, dict[str, Any]] = field(default_factory=dict)  # planner topics due this tick
+    #: What the planner asked for before the limits layer (None: the tick held or braked): the limiter's action
+    #: is requested - position.
+    requested: list[float] | None = None
