@@ -111,6 +111,11 @@ class Core:
         return machine.state.state in MOTION or not machine.limiter.at_rest
 
     def _publish(self, info: TickInfo) -> None:
+        if info.index != self.machine.tick_index:
+            # A catch-up tick ran before this tick's snapshot was taken: its state is gone, and sending the newer
+            # state under both ticks would show that tick twice. The newer tick's own snapshot follows.
+            self._dropped += 1
+            return
         self._last_started_ns = info.started_ns
         now = time.monotonic()
         self._pace(now)

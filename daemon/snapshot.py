@@ -41,7 +41,7 @@ class Snapshot:
     loop: dict[str, Any]  # LoopStats fields, refreshed a few times a second
     transports: list[dict[str, Any]]  # TransportStatus fields, refreshed with the loop figures
     rate_hz: float  # the loop rate a moving machine runs at
-    dropped: int = 0  # snapshots the core could not hand over (tetherd was not reading)
+    dropped: int = 0  # snapshots the core could not hand over (tetherd was not reading, or a catch-up tick ran first)
     samples: dict[str, dict[str, Any]] = field(default_factory=dict)  # planner topics due this tick
     #: What the planner asked for before the limits layer (None: the tick held or braked): the limiter's action
     #: is requested - position.

@@ -78,6 +78,7 @@ EXTENSIONS: dict[str, dict[str, str]] = {
         "inject": "make a simulated device show a fault (tetherd --sim); `clear` ends them",
     },
     "tether.protocol.cli_physics": {"sim": "physics simulation of a legged robot (offline, no daemon)"},
+    "tether.protocol.cli_record": {"record": "the flight recorder's files (offline): list, export a job, summary"},
 }
 
 

@@ -240,14 +240,14 @@ class Recorder:
             out.append(("/transports", {"tick": snap.tick, "transports": snap.transports}))
         if snap.dropped != self._core_dropped:
             out.append(msg.log(ns, msg.WARNING, f"the core dropped {snap.dropped - self._core_dropped} snapshots "
-                               "(tetherd was not reading)"))
+                               "(tetherd was not reading, or a catch-up tick came first)"))
             self._core_dropped = snap.dropped
         now = time.monotonic()
         if now >= self._slow_due:
             self._slow_due = now + SLOW_PERIOD_S
             reached, duration, rate = snap.progress
-            out.append(("/loop", {"tick": snap.tick, **snap.loop, "recorder_dropped": self.queue_dropped
-                                  + self.disk_dropped}))
+            out.append(("/loop", {"tick": snap.tick, **snap.loop, "core_dropped": snap.dropped,
+                                  "recorder_dropped": self.queue_dropped + self.disk_dropped}))
             out.append(("/planner", {"tick": snap.tick, "speed_factor": snap.speed_factor, "reached_s": reached,
                                      "duration_s": duration, "rate": rate, **snap.planner}))
         if now >= self._scene_due:

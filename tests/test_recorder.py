@@ -1,0 +1,262 @@
+"""The flight recorder end to end: tetherd --sim records, and the independent ``mcap`` reader (not the Foxglove SDK
+that wrote the files) reads them back; the live Foxglove server is read by a WebSocket client written against the
+published Foxglove WebSocket protocol (JSON control messages, binary message frames: opcode 1, u32 subscription id,
+u64 log time, payload, little-endian)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.exceptions import McapError
+from mcap.records import Channel, Footer, Message, Metadata
+from mcap.stream_reader import StreamReader
+
+from tests.e2e_util import PRINTER9, REPO, Daemon, StartDaemon, status, until, wait_state
+from tether.protocol.cli import main as tetherctl
+from tether.protocol.client import Client
+from tether.protocol.connect import ConnectionLost
+
+pytestmark = pytest.mark.slow
+
+FLUSH_S = 0.3
+LIVE_HZ = 20.0
+
+
+# ----- reading, with the mcap library only --------------------------------------------------------------------
+
+
+class Recording:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.meta: dict[str, str] = {}
+        self.by_topic: dict[str, list[dict[str, Any]]] = {}
+        self.complete = False
+        self.cut_short: str | None = None
+        topics: dict[int, str] = {}
+        with path.open("rb") as stream:
+            try:
+                for record in StreamReader(stream, emit_chunks=False).records:
+                    if isinstance(record, Channel):
+                        topics[record.id] = record.topic
+                    elif isinstance(record, Message):
+                        self.by_topic.setdefault(topics[record.channel_id], []).append(json.loads(record.data))
+                    elif isinstance(record, Metadata) and record.name == "tether":
+                        self.meta = dict(record.metadata)
+                    elif isinstance(record, Footer):
+                        self.complete = True
+            except McapError as exc:  # the chunk being filled when the writer died
+                self.cut_short = str(exc)
+
+    def __getitem__(self, topic: str) -> list[dict[str, Any]]:
+        return self.by_topic.get(topic, [])
+
+    def ticks(self) -> list[int]:
+        return [m["tick"] for m in self["/joint_states"]]
+
+
+def recordings(daemon: Daemon) -> list[Recording]:
+    folder = daemon.settings_path.parent / "recordings"
+    return [Recording(p) for p in sorted(folder.glob("*.mcap"))]
+
+
+def job_files(daemon: Daemon, name: str) -> list[Recording]:
+    return [r for r in recordings(daemon) if r.meta.get("kind") == "job" and r.meta.get("job") == name]
+
+
+def vase(tmp_path: Path, height_mm: float = 0.6) -> Path:
+    out = tmp_path / "vase.gcode"
+    subprocess.run([sys.executable, str(REPO / "examples" / "vase.py"), str(out), "--radius-mm", "12",
+                    "--height-mm", str(height_mm)], check=True)
+    return out
+
+
+def printer(tmp_path: Path, extra: str = "") -> str:
+    return (PRINTER9.read_text() + f'\n[server]\nprogram_dirs = ["{tmp_path}"]\n'
+            f"\n[recorder]\nflush_s = {FLUSH_S}\n{extra}")
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+# ----- the live Foxglove client -------------------------------------------------------------------------------
+
+
+async def live_joint_states(port: int, seconds: float) -> tuple[str, list[dict[str, Any]]]:
+    """Connect, subscribe to /joint_states, collect its messages for ``seconds``: (subprotocol, messages)."""
+    import aiohttp
+
+    got: list[dict[str, Any]] = []
+    async with aiohttp.ClientSession() as session, session.ws_connect(
+            f"ws://127.0.0.1:{port}", protocols=("foxglove.sdk.v1", "foxglove.websocket.v1")) as ws:
+        channel = None
+        async with asyncio.timeout(10):
+            while channel is None:
+                frame = await ws.receive()
+                assert frame.type == aiohttp.WSMsgType.TEXT, frame
+                message = json.loads(frame.data)
+                if message["op"] == "advertise":
+                    channel = next((c for c in message["channels"] if c["topic"] == "/joint_states"), None)
+        assert channel["encoding"] == "json" and channel["schemaName"] == "sensor_msgs/JointState"
+        await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel["id"]}]}))
+        loop = asyncio.get_running_loop()
+        end = loop.time() + seconds
+        while (left := end - loop.time()) > 0:
+            try:
+                frame = await ws.receive(timeout=left)
+            except TimeoutError:
+                break
+            if frame.type == aiohttp.WSMsgType.BINARY and frame.data[0] == 1:
+                subscription, _log_ns = struct.unpack_from("<IQ", frame.data, 1)
+                assert subscription == 7
+                got.append(json.loads(frame.data[13:]))
+        protocol = ws.protocol or ""
+    return protocol, got
+
+
+# ----- the printer ------------------------------------------------------------------------------------------
+
+
+def test_a_vase_print_is_recorded_tick_by_tick_with_every_command_and_the_fault(tetherd: StartDaemon,
+                                                                                  tmp_path: Path) -> None:
+    """Speed change, trim, pause, reverse, a link fault and its clear, to the end of the print; the live server
+    on beside it."""
+    program = vase(tmp_path)
+    port = free_port()
+    daemon = tetherd(config_text=printer(tmp_path, f"\n[foxglove]\nenabled = true\nport = {port}\n"
+                                                   f"rate_hz = {LIVE_HZ}\n"))
+    received: list[tuple[int, list[float]]] = []
+
+    async def subscriber(client: Client) -> None:
+        async with await client.subscribe(["setpoints"], rate_hz=50.0) as sub:
+            async for note in sub:
+                received.append((note.sample["tick"], note.sample["position"]))
+
+    async def body() -> tuple[str, list[dict[str, Any]]]:
+        async with await Client.connect(daemon.socket_path) as client:
+            watcher = asyncio.ensure_future(subscriber(client))
+            await client.call("load", {"path": str(program)})
+            await client.call("start")
+            await until(lambda: status(client), lambda s: s["job"]["progress"] > 0.02, timeout=20,
+                        what="the print to get going")
+            live = await live_joint_states(port, 2.0)
+            await client.call("set", {"path": "speed_factor", "value": 3.0})
+            await client.call("trim", {"cable": "cable3", "mm": 0.8})
+            await client.call("pause")
+            await until(lambda: status(client), lambda s: all(a["velocity"] == 0.0 for a in s["axes"]),
+                        timeout=10, what="paused at rest")
+            await client.call("reverse")
+            await asyncio.sleep(0.5)
+            await client.call("resume")
+            await asyncio.sleep(0.3)
+            await client.call("sim.inject", {"transport": "winches", "fault": "heartbeat_stop"})
+            await wait_state(client, "fault", timeout=15)
+            await client.call("sim.inject", {"transport": "winches", "fault": "clear"})
+            await until(lambda: client.call("clear"), lambda r: r["state"] == "ready", timeout=15,
+                        what="clear accepted once the link is back")
+            await client.call("resume")
+            await wait_state(client, "idle", timeout=60)
+            await asyncio.sleep(0.3)
+            watcher.cancel()
+            return live
+
+    protocol, live = asyncio.run(body())
+    # The job's file is closed when the job ends; the buffer file after it is still being written.
+    [job] = job_files(daemon, "vase.gcode")
+    assert job.complete and job.cut_short is None
+    ticks = job.ticks()
+    assert ticks == sorted(set(ticks)), "a tick recorded twice or out of order"
+    every = [t for r in recordings(daemon) for t in r.ticks()]
+    assert len(every) == len(set(every)), "a tick in two files"
+    # Ticks absent from the file are deadlines the loop skipped and snapshots the core could not send (both its
+    # own counts, a few times a second), none else.
+    files = recordings(daemon)
+    after = files[[r.path for r in files].index(job.path) + 1]  # the buffer file the recorder went on with
+    first, last = job["/loop"][0], after["/loop"][0]
+    counted = (last["skipped_ticks"] - first["skipped_ticks"] + last["core_dropped"] - first["core_dropped"])
+    absent = sum(b - a - 1 for a, b in zip(ticks, ticks[1:], strict=False))
+    assert absent <= counted + 5, (absent, counted)
+    assert last["recorder_dropped"] == 0
+    # What a subscriber was sent is what was recorded for that tick.
+    recorded = {m["tick"]: m["position"] for r in recordings(daemon) for m in r["/joint_states"]}
+    during = [(t, p) for t, p in received if ticks[0] <= t <= ticks[-1]]
+    assert len(during) > 100
+    assert all(recorded[t] == p for t, p in during)
+    # Each command with its peer (this process). The load and start may land in the buffer file just before the
+    # job's: the job's file opens with the first tick that has the job, after the replies.
+    commands = [c for r in files for c in r["/commands"]]
+    mine = [(c["method"], c["ok"]) for c in commands if c["uid"] == os.getuid() and c["pid"] == os.getpid()]
+    for method in ("load", "start", "set", "trim", "pause", "reverse", "resume", "sim.inject", "clear"):
+        assert (method, True) in mine, (method, mine)
+    assert [c["params"] for c in commands if c["method"] == "set"] == [{"path": "speed_factor",
+                                                                               "value": 3.0}]
+    states = [s["state"] for s in job["/state"]]
+    for state in ("ready", "running", "paused", "reversing", "fault"):
+        assert state in states, states
+    assert after["/state"][0]["state"] == "idle"  # the job ended: the buffer goes on
+    [fault] = [s for s in job["/state"] if s["state"] == "fault"]
+    assert "winches" in fault["reason"]
+    assert any("winches" in entry["message"] and entry["level"] == 4 for entry in job["/log"])
+    # The limits layer's action, the planner's view, the 3D scene.
+    assert any(entry["mode"] == "follow" for entry in job["/limiter"])
+    assert any(entry["mode"] == "hold" for entry in job["/limiter"])
+    assert max(p["speed_factor"] for p in job["/planner"]) == 3.0
+    assert any(p.get("trims_mm", {}).get("cable3") == 0.8 for p in job["/planner"])
+    assert job["/printer/print"] and len(job["/printer/print"][0]["tensions_n"]) == 9
+    assert {e["id"] for u in job["/scene"] for e in u["entities"]} >= {"frame", "cables"}
+    # Live: the subprotocol the SDK serves, joint states at the configured rate.
+    assert protocol in ("foxglove.sdk.v1", "foxglove.websocket.v1")
+    assert LIVE_HZ * 2.0 * 0.7 <= len(live) <= LIVE_HZ * 2.0 * 1.3 + 2, len(live)
+    assert len(live[0]["position"]) == 10 and live[0]["name"][0] == "cable1"
+    # Offline, from the CLI.
+    assert tetherctl(["record", "summary", str(job.path)]) == 0
+    out = tmp_path / "out.mcap"
+    assert tetherctl(["record", "export", "vase.gcode", "--dir", str(job.path.parent), "--out", str(out)]) == 0
+    assert Recording(out).ticks() == ticks
+
+
+def test_kill_9_mid_job_leaves_the_recording_readable_up_to_its_last_flush(tetherd: StartDaemon,
+                                                                           tmp_path: Path) -> None:
+    program = vase(tmp_path, height_mm=3.0)
+    daemon = tetherd(config_text=printer(tmp_path))
+
+    at_kill: list[int] = []
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            await client.call("load", {"path": str(program)})
+            await client.call("start")
+            await until(lambda: status(client), lambda s: s["job"]["progress"] > 0.05, timeout=20,
+                        what="the print to get going")
+            async with await client.subscribe(["setpoints"], rate_hz=250.0) as sub:
+                async for note in sub:
+                    at_kill.append(note.sample["tick"])
+                    daemon.exit_expected = True
+                    os.kill(daemon.pid, signal.SIGKILL)
+                    break
+
+    with contextlib.suppress(ConnectionLost):
+        asyncio.run(body())
+    [tick_at_kill] = at_kill
+    daemon.wait_exit(5)
+    [job] = job_files(daemon, "vase.gcode")
+    assert not job.complete and job.cut_short is not None  # no footer: the writer never closed it
+    ticks = job.ticks()
+    assert len(ticks) > 250  # over a second of ticks made it to disk
+    lost_s = (tick_at_kill - ticks[-1]) / 250.0
+    # At most one flush interval and the recorder thread's batch are lost.
+    assert 0 <= lost_s <= FLUSH_S + 0.1, lost_s
