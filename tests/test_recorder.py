@@ -261,3 +261,75 @@ def test_kill_9_mid_job_leaves_the_recording_readable_up_to_its_last_flush(tethe
     lost_s = (tick_at_kill - ticks[-1]) / 250.0
     # At most one flush interval and the recorder thread's batch are lost.
     assert 0 <= lost_s <= FLUSH_S + 0.1, lost_s
+
+
+# ----- the spider and the lidar ---------------------------------------------------------------------------
+
+
+def _as_text(sample: dict[str, Any]) -> str:
+    return json.dumps(sample, sort_keys=True)
+
+
+def test_a_spider_walk_records_its_feet_and_pose(tetherd: StartDaemon) -> None:
+    examples = REPO / "examples"
+    daemon = tetherd(config_text=(examples / "spider.toml").read_text()
+                     + f'\n[server]\nprogram_dirs = ["{examples}"]\n')
+    received: list[dict[str, Any]] = []
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            await client.call("load", {"path": str(examples / "spider-live.toml")})
+            await client.call("start")
+            await client.call("pose", {"name": "stand"})
+            await asyncio.sleep(2.5)
+            await client.call("walk", {"direction": "forward", "speed_mm_s": 20.0})
+            async with await client.subscribe(["feet"], rate_hz=5.0) as sub:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(4):
+                        async for note in sub:
+                            received.append(note.sample)
+            await client.call("stop")
+            await wait_state(client, "idle", timeout=20)
+            await asyncio.sleep(0.3)
+
+    asyncio.run(body())
+    [job] = job_files(daemon, "live control")
+    assert job.complete
+    recorded = {_as_text(s) for s in job["/spider/feet"]}
+    assert len(received) >= 10 and all(_as_text(s) in recorded for s in received)
+    poses = job["/spider/pose"]
+    assert poses[-1]["pose"]["position"]["x"] > poses[0]["pose"]["position"]["x"]  # it walked forward
+    assert max(p["pose"]["position"]["z"] for p in poses) == pytest.approx(0.09)  # stood at its 90 mm
+    swinging = [any(s["swinging"]) for s in job["/spider/feet"]]
+    assert any(swinging) and not all(swinging)
+    entities = {e["id"] for u in job["/scene"] for e in u["entities"]}
+    assert entities >= {"feet", "body"}
+    assert {t["child_frame_id"] for m in job["/tf"] for t in m["transforms"]} == {"body"}
+
+
+def test_a_lidar_scan_records_the_ranges_the_planner_reported(tetherd: StartDaemon) -> None:
+    examples = REPO / "examples"
+    daemon = tetherd(config_text=(examples / "lidar.toml").read_text().replace('"examples/', f'"{REPO}/examples/'))
+    received: list[dict[str, Any]] = []
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            async with await client.subscribe(["scan"], rate_hz=4.0) as sub:
+                await client.call("load", {"program": 'name = "one turn"\nrevolutions = 1\n'})
+                await client.call("start")
+                async with asyncio.timeout(30):
+                    async for note in sub:
+                        received.append(note.sample)
+                        if (await status(client))["state"] == "idle":
+                            break
+            await asyncio.sleep(0.3)
+
+    asyncio.run(body())
+    [job] = job_files(daemon, "one turn")
+    raw = {_as_text(s) for r in recordings(daemon) for s in r["/lidar/raw"]}
+    during = [s for s in received if s["beams"] > 0]
+    assert len(during) >= 5 and all(_as_text(s) in raw for s in during)
+    for standard, sample in zip(job["/lidar/scan"], job["/lidar/raw"], strict=True):
+        assert standard["ranges"] == [None if r is None else r * 1e-3 for r in sample["ranges"]]
+        assert standard["start_angle"] == sample["angle_min"] and standard["end_angle"] == sample["angle_max"]
+    assert any(r is not None for r in job["/lidar/scan"][-1]["ranges"])
