@@ -9,6 +9,7 @@ flushed (every ``recorder.flush_s``).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -24,7 +25,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 SUFFIX = ".mcap"
-_NAME = re.compile(r"^(?P<machine>.+?)-(?P<stamp>\d{8}T\d{6}\.\d{3}Z)-(?P<kind>job|buffer)(?:-(?P<job>.*)-p(?P<part>\d+))?$")
+_NAME = re.compile(r"^(?P<machine>.+?)-(?P<stamp>\d{8}T\d{6}\.\d{3}Z)-(?P<kind>job|buffer)"
+                   r"(?:-(?P<job>.*)-p(?P<part>\d+))?$")
 
 
 def safe(text: str) -> str:
@@ -139,7 +141,7 @@ def export(paths: list[Path], out: Path) -> int:
                         channel_ids[topic] = writer.register_channel(topic, "json", schema_ids[schema_name])
                     writer.add_message(channel_ids[topic], int(log_time), data, int(log_time))
                     count += 1
-        writer.finish()
+        writer.finish()  # type: ignore[no-untyped-call]
     return count
 
 
@@ -206,7 +208,7 @@ def summary(path: Path) -> Summary:
         elif topic == "/printer/print" and "tensions_n" in body:
             for name, value in zip(body["cables"], body["tensions_n"], strict=True):
                 tension[name] = max(tension.get(name, -math.inf), value)
-    absent = sum(b - a - 1 for a, b in zip(ticks, ticks[1:], strict=False) if b > a + 1)
+    absent = sum(b - a - 1 for a, b in itertools.pairwise(ticks) if b > a + 1)
     skipped = missed_last - (missed_first or 0)
     return Summary(machine=meta.get("machine", "?"), kind=meta.get("kind", "?"), job=meta.get("job") or None,
                    complete=found.complete, duration_s=(max(times) - min(times)) / 1e9 if times else 0.0,

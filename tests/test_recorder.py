@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import os
 import signal
@@ -68,6 +69,14 @@ class Recording:
 def recordings(daemon: Daemon) -> list[Recording]:
     folder = daemon.settings_path.parent / "recordings"
     return [Recording(p) for p in sorted(folder.glob("*.mcap"))]
+
+
+def stopped(daemon: Daemon) -> Daemon:
+    """SIGTERM and wait: every file closed, the newest buffer file too."""
+    daemon.send_signal(signal.SIGTERM)
+    assert daemon.wait_exit(20) == 0
+    daemon.exit_expected = True
+    return daemon
 
 
 def job_files(daemon: Daemon, name: str) -> list[Recording]:
@@ -175,8 +184,7 @@ def test_a_vase_print_is_recorded_tick_by_tick_with_every_command_and_the_fault(
             return live
 
     protocol, live = asyncio.run(body())
-    # The job's file is closed when the job ends; the buffer file after it is still being written.
-    [job] = job_files(daemon, "vase.gcode")
+    [job] = job_files(stopped(daemon), "vase.gcode")
     assert job.complete and job.cut_short is None
     ticks = job.ticks()
     assert ticks == sorted(set(ticks)), "a tick recorded twice or out of order"
@@ -188,7 +196,7 @@ def test_a_vase_print_is_recorded_tick_by_tick_with_every_command_and_the_fault(
     after = files[[r.path for r in files].index(job.path) + 1]  # the buffer file the recorder went on with
     first, last = job["/loop"][0], after["/loop"][0]
     counted = (last["skipped_ticks"] - first["skipped_ticks"] + last["core_dropped"] - first["core_dropped"])
-    absent = sum(b - a - 1 for a, b in zip(ticks, ticks[1:], strict=False))
+    absent = sum(b - a - 1 for a, b in itertools.pairwise(ticks))
     assert absent <= counted + 5, (absent, counted)
     assert last["recorder_dropped"] == 0
     # What a subscriber was sent is what was recorded for that tick.
@@ -293,7 +301,7 @@ def test_a_spider_walk_records_its_feet_and_pose(tetherd: StartDaemon) -> None:
             await asyncio.sleep(0.3)
 
     asyncio.run(body())
-    [job] = job_files(daemon, "live control")
+    [job] = job_files(stopped(daemon), "live control")
     assert job.complete
     recorded = {_as_text(s) for s in job["/spider/feet"]}
     assert len(received) >= 10 and all(_as_text(s) in recorded for s in received)
@@ -325,7 +333,7 @@ def test_a_lidar_scan_records_the_ranges_the_planner_reported(tetherd: StartDaem
             await asyncio.sleep(0.3)
 
     asyncio.run(body())
-    [job] = job_files(daemon, "one turn")
+    [job] = job_files(stopped(daemon), "one turn")
     raw = {_as_text(s) for r in recordings(daemon) for s in r["/lidar/raw"]}
     during = [s for s in received if s["beams"] > 0]
     assert len(during) >= 5 and all(_as_text(s) in raw for s in during)

@@ -69,9 +69,17 @@ class Sink:
         return len(data)
 
     def seek(self, offset: int, whence: int = 0) -> int:
-        if self.failed is not None:
-            return self.bytes if whence == os.SEEK_CUR else offset
-        return self.stream.seek(offset, whence)
+        if self.failed is None:
+            try:
+                return self.stream.seek(offset, whence)
+            except OSError as exc:  # a buffered file writes what it holds before it seeks
+                self.failed = exc
+        return self.bytes if whence == os.SEEK_CUR else offset
+
+    def refuse(self, exc: Exception) -> None:
+        """The SDK said a write failed (it raises RuntimeError for an I/O error it saw)."""
+        if self.failed is None:
+            self.failed = exc if isinstance(exc, OSError) else OSError(str(exc))
 
     def flush(self) -> None:
         if self.failed is None:
@@ -187,7 +195,10 @@ class Recorder:
                               self.settings.foxglove.port, exc)
             while True:
                 stopping = self._stop.wait(BATCH_S)
-                self._drain()
+                try:
+                    self._drain()
+                except Exception:  # a bug in one message: log it, go on with the next batch
+                    log.exception("the recorder failed on a batch of snapshots")
                 if stopping:
                     break
         except Exception:
@@ -210,8 +221,10 @@ class Recorder:
         segment = self._segment
         if segment is not None and now >= self._flush_due:
             self._flush_due = now + self.settings.recorder.flush_s
-            with contextlib.suppress(Exception):
+            try:
                 segment.writer.flush()
+            except RuntimeError as exc:
+                segment.sink.refuse(exc)
             segment.sink.flush()
         if segment is not None and segment.sink.failed is not None:
             self._failed(segment.sink.failed)
@@ -274,7 +287,11 @@ class Recorder:
                 log.warning("not recorded: %s carries what JSON cannot (%s)", topic, exc)
                 continue
             if segment is not None and self._channels is not None:
-                self._channels.log(topic, data, ns)
+                try:
+                    self._channels.log(topic, data, ns)
+                except RuntimeError as exc:
+                    segment.sink.refuse(exc)
+                    segment = None
             if to_live is not None:
                 to_live.log(topic, data, ns)
 
@@ -310,6 +327,7 @@ class Recorder:
         stamp = now.strftime("%Y%m%dT%H%M%S.") + f"{now.microsecond // 1000:03d}Z"
         job = target[2] if target[0] == "job" else None
         path = self.folder / file_name(machine, stamp, target[0], job, part)
+        sink: Sink | None = None
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
             sink = Sink(self._opener(path))
@@ -319,8 +337,13 @@ class Recorder:
                 "machine": machine, "kind": target[0], "job": job or "", "job_id": str(target[1]) if job else "",
                 "part": str(part), "axes": json.dumps(list(self.settings.axes)), "planner": self.settings.planner.kind,
                 "rate_hz": str(self.settings.loop.rate_hz), "first_tick": str(snap.tick)})
-        except OSError as exc:
-            self._failed(exc)
+        except (OSError, RuntimeError) as exc:  # RuntimeError: the SDK's word for an I/O error it met
+            if sink is not None:  # a file with not even its header: nothing in it to keep
+                with contextlib.suppress(OSError):
+                    sink.stream.close()
+                with contextlib.suppress(OSError):
+                    path.unlink()
+            self._failed(exc if isinstance(exc, OSError) else OSError(str(exc)))
             return
         self._segment = Segment(path, sink, writer, target, part, time.monotonic())
         self._flush_due = time.monotonic() + self.settings.recorder.flush_s
