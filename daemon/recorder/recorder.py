@@ -42,6 +42,7 @@ RETRY_S = 5.0
 SLOW_PERIOD_S = 0.25
 SCENE_PERIOD_S = 10.0
 RETAIN_PERIOD_S = 30.0
+DROPPED_LOG_PERIOD_S = 5.0
 
 Opener = Callable[[Path], IO[bytes]]
 
@@ -136,7 +137,7 @@ class Recorder:
         self._transports: list[dict[str, Any]] | None = None
         self._core_dropped = 0
         self._slow_due = self._scene_due = self._flush_due = self._retain_due = 0.0
-        self._retry_at = 0.0
+        self._retry_at = self._dropped_log_due = 0.0
         self._dropping_since: int | None = None
 
     @property
@@ -251,11 +252,12 @@ class Recorder:
         if snap.transports != self._transports:
             self._transports = snap.transports
             out.append(("/transports", {"tick": snap.tick, "transports": snap.transports}))
-        if snap.dropped != self._core_dropped:
+        now = time.monotonic()
+        if snap.dropped > self._core_dropped and now >= self._dropped_log_due:  # said every few seconds at most
+            self._dropped_log_due = now + DROPPED_LOG_PERIOD_S
             out.append(msg.log(ns, msg.WARNING, f"the core dropped {snap.dropped - self._core_dropped} snapshots "
                                "(tetherd was not reading, or a catch-up tick came first)"))
             self._core_dropped = snap.dropped
-        now = time.monotonic()
         if now >= self._slow_due:
             self._slow_due = now + SLOW_PERIOD_S
             reached, duration, rate = snap.progress
