@@ -90,6 +90,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.planners
 	$(BIN)/python -m bench.physics
 	$(BIN)/python -m bench.web
+	$(BIN)/python -m bench.recorder
 
 # Each benchmark that has a tiny size, at that size: a broken benchmark is caught as it breaks (CI runs this).
 bench-smoke: $(STAMP)
@@ -97,6 +98,7 @@ bench-smoke: $(STAMP)
 	$(BIN)/python -m bench.ik --smoke
 	$(BIN)/python -m bench.wire --smoke
 	$(BIN)/python -m bench.cli --smoke
+	$(BIN)/python -m bench.recorder --smoke
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 TYPECHECK := build/typecheck
