@@ -140,8 +140,8 @@ async def live_joint_states(port: int, seconds: float) -> tuple[str, list[dict[s
 # ----- the printer ------------------------------------------------------------------------------------------
 
 
-def test_a_vase_print_is_recorded_tick_by_tick_with_every_command_and_the_fault(tetherd: StartDaemon,
-                                                                                  tmp_path: Path) -> None:
+def test_a_vase_print_is_recorded_tick_by_tick_with_every_command_and_the_fault(
+        tetherd: StartDaemon, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Speed change, trim, pause, reverse, a link fault and its clear, to the end of the print; the live server
     on beside it."""
     program = vase(tmp_path)
@@ -231,8 +231,16 @@ def test_a_vase_print_is_recorded_tick_by_tick_with_every_command_and_the_fault(
     assert protocol in ("foxglove.sdk.v1", "foxglove.websocket.v1")
     assert LIVE_HZ * 2.0 * 0.7 <= len(live) <= LIVE_HZ * 2.0 * 1.3 + 2, len(live)
     assert len(live[0]["position"]) == 10 and live[0]["name"][0] == "cable1"
-    # Offline, from the CLI.
-    assert tetherctl(["record", "summary", str(job.path)]) == 0
+    # Offline, from the CLI (the daemon is gone).
+    capsys.readouterr()
+    assert tetherctl(["record", "list", "--dir", str(job.path.parent), "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert [(e["kind"], e["job"]) for e in listed] == [("buffer", None), ("job", "vase.gcode"), ("buffer", None)]
+    assert tetherctl(["record", "summary", str(job.path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["job"] == "vase.gcode" and summary["complete"] and summary["ticks"] == len(ticks)
+    assert len(summary["faults"]) == 1 and "winches" in summary["faults"][0]
+    assert 0 < summary["peak_speed"]["cable1"] <= 400.0 and summary["peak_tension_n"]["cable7"] > 20.0
     out = tmp_path / "out.mcap"
     assert tetherctl(["record", "export", "vase.gcode", "--dir", str(job.path.parent), "--out", str(out)]) == 0
     assert Recording(out).ticks() == ticks
