@@ -172,6 +172,9 @@ class Recorder:
     def configure(self, settings: Settings) -> None:
         """The live fields of a reload (retention, segment length, rates): read by the thread at its next use."""
         self.settings = settings
+        live = self._live
+        if live is not None:
+            live.period_ns = int(1e9 / settings.foxglove.rate_hz)
 
     def close(self) -> None:
         """Write what is queued, close the file and the live server (blocks: call it from a worker thread)."""
