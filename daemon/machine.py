@@ -69,7 +69,7 @@ class Machine:
         self.slots = self._build_transports(settings)
         self.feedback = Feedback(np.full(len(self.axes.names), np.nan), np.full(len(self.axes.names), np.nan))
         self.tick_index = 0
-        self.requested: FloatArray | None = None  # what the planner asked for this tick (None: held or braked)
+        self.requested: FloatArray | None = None  # what the planner asked for and the limits took (None: held, braked)
         self.rate_hz = settings.loop.rate_hz  # the loop rate in force (the service updates it)
         self.unopened: set[str] = set()  # transports that failed to open at start (open(keep_going=True))
         self.job_ran = False  # the current job has run since it was made current (start then means restart)
@@ -139,11 +139,11 @@ class Machine:
         if state in MOVING:
             try:
                 result = self.planner.step(dt, MOTION[state], self.feedback)
-                self.requested = result.position
                 if result.estop is not None:
                     self.estop(result.estop)
                     return
                 out = self.limiter.apply(result.position, dt, result.velocity)
+                self.requested = result.position  # the limits layer took it (clamped perhaps): the tick follows it
                 if result.finished and self.state.can(Event.FINISHED):
                     self._finished(state)
             except LimitFault as exc:
