@@ -47,6 +47,7 @@ nav:
   # Programs beside tetherd that talk to it or to other tools (the browser view, recorders, other hosts' APIs).
   - Integrations:
       - tether-web: integrations/web.md
+      - Flight recorder and Foxglove: integrations/recorder.md
   - Service:
       - systemd: service/systemd.md
       - Who may do what: service/access.md

@@ -111,6 +111,11 @@ class Core:
         return machine.state.state in MOTION or not machine.limiter.at_rest
 
     def _publish(self, info: TickInfo) -> None:
+        if info.index != self.machine.tick_index:
+            # A catch-up tick ran before this tick's snapshot was taken: its state is gone, and sending the newer
+            # state under both ticks would show that tick twice. The newer tick's own snapshot follows.
+            self._dropped += 1
+            return
         self._last_started_ns = info.started_ns
         now = time.monotonic()
         self._pace(now)
@@ -179,7 +184,8 @@ class Core:
             feedback_velocity=nan_to_none(machine.feedback.velocity), job=self._job,
             progress=planner.progress() if job is not None else (0.0, 0.0, 0.0),
             speed_factor=planner.speed_factor, planner=planner.snapshot(), loop=self._loop_figures,
-            transports=self._transport_figures, rate_hz=machine.rate_hz, dropped=self._dropped, samples=samples)
+            transports=self._transport_figures, rate_hz=machine.rate_hz, dropped=self._dropped, samples=samples,
+            requested=None if machine.requested is None or info is None else machine.requested.tolist())
 
     # ----- commands --------------------------------------------------------------------------------------------
 
