@@ -98,11 +98,17 @@ class Core:
         self._last_started_ns = 0
         self._links: list[tuple[Any, str | None]] = []
         self._tasks: set[asyncio.Task[None]] = set()
+        self._state_at_tick: State | None = None  # the state the planner's last step ran in
+        self._ticked: asyncio.Future[None] | None = None  # resolved by the next tick
 
     # ----- the tick --------------------------------------------------------------------------------------------
 
     def _tick(self, info: TickInfo) -> None:
         self.machine.tick(info)
+        self._state_at_tick = self.machine.state.state
+        if self._ticked is not None:
+            self._ticked.set_result(None)
+            self._ticked = None
         # Handing the snapshot over happens after the tick, in its slack.
         asyncio.get_running_loop().call_soon(self._publish, info)
 
@@ -323,6 +329,11 @@ class Core:
         return self._fire(Event.CLEAR)
 
     async def _method(self, name: str, params: BaseModel) -> BaseModel:
+        if self.machine.state.state is not self._state_at_tick:
+            # A planner learns of a transition in its next step: a method sent right after `start` waits for it.
+            if self._ticked is None:
+                self._ticked = asyncio.get_running_loop().create_future()
+            await asyncio.shield(self._ticked)
         method = self.machine.planner.methods().get(name)
         if method is None:
             raise RpcError(ErrorCode.METHOD_NOT_FOUND, f"the planner in force has no method {name!r}")

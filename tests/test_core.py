@@ -295,3 +295,22 @@ def test_a_client_pipelining_requests_does_not_cost_the_loop_its_ticks(tetherd: 
             f"{flooded} late or skipped ticks in {window_s:.1f} s with the flood, {baseline} in 2 s without"
 
     run(body(), timeout=90)
+
+
+def test_a_planner_method_right_after_start_finds_the_job_running(tetherd: StartDaemon) -> None:
+    """`tetherctl start && tetherctl pose stand`: the pose lands after the tick that ran the start, never before
+    the planner has seen the job running (it was refused as "loaded but not running")."""
+    daemon = tetherd(config_text=(EXAMPLES / "spider.toml").read_text(encoding="utf-8")
+                     + f'\n[server]\nprogram_dirs = ["{EXAMPLES}"]\n')
+
+    async def body() -> None:
+        async with await Client.connect(daemon.socket_path) as client:
+            for _ in range(3):  # each round: the loop resting, then woken by the start
+                await client.call("load", {"path": str(EXAMPLES / "spider-live.toml")})
+                start, pose = client.call("start"), client.call("pose", {"name": "stand"})  # pipelined
+                assert (await start)["state"] == "running"
+                await pose
+                await client.call("stop")
+                await wait_state(client, "idle", timeout=20)
+
+    run(body(), timeout=90)
