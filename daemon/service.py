@@ -18,9 +18,9 @@ import socket
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from watchfiles import awatch
 
 from tether.daemon.core import client_events, illegal, job_error
@@ -41,6 +41,9 @@ from tether.daemon.worker import PreflightCancelled, PreflightWorker
 from tether.planners.base import JobError, JobSource, Planner
 from tether.protocol import messages as m
 from tether.protocol.errors import ErrorCode, RpcError
+
+if TYPE_CHECKING:
+    from tether.daemon.klippy.endpoint import KlippyEndpoint
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +93,7 @@ class Service:
         self._schema_cache: tuple[dict[str, Route], m.SchemaResult] | None = None
         self._status_cache: tuple[Snapshot, int, m.StatusResult] | None = None
         self._soft_version = 0  # bumped by anything status shows that the snapshot does not carry
+        self.klippy: KlippyEndpoint | None = None  # Klipper's API socket, for Moonraker (settings [klippy])
 
     @property
     def snapshot(self) -> Snapshot:
@@ -141,6 +145,11 @@ class Service:
                 tasks.append(loop.create_task(self._watch_settings(), name="settings-watch"))
                 await asyncio.sleep(0)  # its set-up (imports of a few hundred ms) runs before any client is served
             await self.server.start(sock)
+            if self.settings.klippy.enabled:
+                from tether.daemon.klippy.endpoint import KlippyEndpoint
+
+                self.klippy = KlippyEndpoint(self)
+                await self.klippy.start()
             loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(self._reload_logged("SIGHUP")))
             log.info("tetherd ready: %s, %d axes, %g Hz (core pid %s)", self.settings.machine.name,
                      len(self.settings.axes), self.settings.loop.rate_hz, self.core.pid)
@@ -202,6 +211,8 @@ class Service:
             await asyncio.sleep(0)  # the journal writes the paused state before it is cancelled
             await self._flush_journal()
         await self.server.close()
+        if self.klippy is not None:
+            await self.klippy.close()
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
@@ -479,6 +490,18 @@ class Service:
             spec = m.MethodSpec(method.params, method.result, method.access, method.summary)
             routes[name] = Route(spec, self._planner_method(name))
         return routes
+
+    async def call(self, method: str, params: dict[str, Any]) -> BaseModel:
+        """A method called from inside tetherd (the Klippy endpoint): the same handler and checks a request on
+        the socket gets. Subscriptions belong to a connection and cannot be called so."""
+        if method in ("subscribe", "unsubscribe"):
+            raise ValueError(f"{method} needs a connection")
+        route = self.routes[method]
+        try:
+            checked = route.spec.params.model_validate(params)
+        except ValidationError as exc:
+            raise RpcError(ErrorCode.INVALID_PARAMS, str(exc)) from None
+        return await route.handler(checked, cast(Connection, None))
 
     def _planner_method(self, name: str) -> Callable[[BaseModel, Connection], Awaitable[BaseModel]]:
         async def route(params: BaseModel, conn: Connection) -> BaseModel:

@@ -296,6 +296,32 @@ class PlannerSection(Model):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class KlippySection(Model):
+    """Klipper's API server protocol on a second Unix socket (tether.daemon.klippy), for Moonraker."""
+
+    enabled: bool = Field(False, json_schema_extra=RESTART, description="serve the Klippy API socket")
+    socket: str = Field("klippy_uds", json_schema_extra=RESTART,
+                        description="its path (relative to the settings file); Moonraker's "
+                        "[server] klippy_uds_address")
+    socket_group: str | None = Field(None, json_schema_extra=RESTART,
+                                     description="group of the socket (mode 0660); who may do what is "
+                                     "server.control_* / read_*, as on tether's own socket")
+    gcodes_dir: str | None = Field(None, json_schema_extra=LIVE,
+                                   description="Moonraker's gcodes folder (relative to the settings file): "
+                                   "SDCARD_PRINT_FILE loads from it; it must be one of server.program_dirs")
+    status_rate_hz: float = Field(4.0, gt=0.0, le=50.0, json_schema_extra=LIVE,
+                                  description="status updates a second at most, to the subscribed client")
+    console_feed_mm_s: float = Field(25.0, gt=0.0, le=1000.0, json_schema_extra=LIVE,
+                                     description="feed of a console move that names none (G1 without F)")
+
+    @field_validator("socket_group")
+    @classmethod
+    def _group_exists(cls, name: str | None) -> str | None:
+        if name is not None:
+            group_id(name)
+        return name
+
+
 class Settings(Model):
     machine: MachineSection = MachineSection()
     loop: LoopSection = LoopSection()
@@ -303,6 +329,7 @@ class Settings(Model):
     logging: LoggingSection = LoggingSection()
     journal: JournalSection = JournalSection()
     planner: PlannerSection = PlannerSection()
+    klippy: KlippySection = KlippySection()
     transports: dict[str, TransportSection] = Field(
         default_factory=lambda: {"sim": TransportSection(kind="sim")})
     axes: dict[str, Axis] = Field(min_length=1)
@@ -313,6 +340,9 @@ class Settings(Model):
             if axis.transport not in self.transports:
                 known = ", ".join(sorted(self.transports)) or "none"
                 raise ValueError(f"axes.{name}.transport: no transport named {axis.transport!r} (known: {known})")
+        if self.klippy.enabled and self.planner.kind != "gcode":
+            raise ValueError(f"klippy.enabled: the Klippy API serves a printer (planner.kind = \"gcode\"), not "
+                             f"planner.kind = {self.planner.kind!r}")
         return self
 
 
