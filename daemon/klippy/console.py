@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import re
 from collections.abc import Awaitable, Callable
 from importlib.metadata import version
 from typing import TYPE_CHECKING, Any
@@ -45,6 +46,23 @@ HELP = {
 }
 
 
+#: Lines before the console's moves in the program it runs (modes and the move to where the effector is).
+PROGRAM_HEAD_LINES = 3
+_LINE = re.compile(r"\bline (\d+)\b")
+
+
+def _named_line(message: str, pending: list[str], head: int) -> str:
+    """A preflight refusal names a line of the program the console built: name the command that was typed."""
+    def typed(match: re.Match[str]) -> str:
+        index = int(match.group(1)) - head - 1
+        if not 0 <= index < len(pending):
+            return match.group(0)
+        source = pending[index].partition(" ; ")[2] or pending[index]
+        return f"{match.group(0)} ('{source}')"
+
+    return _LINE.sub(typed, message, count=1)
+
+
 class ConsoleError(Exception):
     """A command that failed: its message is what Klipper's console would show after ``!!``."""
 
@@ -61,6 +79,7 @@ class Console:
         self._lock = asyncio.Lock()  # one script at a time, as Klipper's G-code queue
         self._pending: list[str] = []  # the current script's moves, as program lines
         self._target: list[float] | None = None  # where the pending moves end (G-code frame, x y z e)
+        self._moves = False  # whether the pending ones go anywhere (a move to where the effector is does not)
         self._handlers: dict[str, Callable[[Command], Awaitable[None]]] = {
             "G0": self._move, "G1": self._move, "G28": self._home, "G4": self._dwell,
             "G90": self._modes, "G91": self._modes, "M82": self._modes, "M83": self._modes, "G92": self._set_position,
@@ -86,7 +105,7 @@ class Console:
                     await self._one(command)
                 await self._flush()
             finally:
-                self._pending, self._target = [], None
+                self._pending, self._target, self._moves = [], None, False
 
     async def _one(self, command: Command) -> None:
         if command.name not in MOTION:
@@ -145,6 +164,7 @@ class Console:
                 target[i] = here[i] + value
         if not moved:
             return
+        self._moves = self._moves or any(abs(a - b) > 1e-4 for a, b in zip(target, here, strict=True))
         words = " ".join(f"{a}{v:.4f}" for a, v in zip("XYZ", target[:3], strict=True))
         e_words = f" E{target[3] - here[3]:.5f}" if target[3] != here[3] else ""
         self._pending.append(f"G1 {words}{e_words} F{self.modal.feed_mm_s * 60.0:.3f} ; {command.line}")
@@ -160,6 +180,7 @@ class Console:
             i = "XYZ".index(axis)
             target[i] = home[i]
             self.modal.homing_origin_mm[i] = 0.0
+        self._moves = self._moves or any(abs(a - b) > 1e-4 for a, b in zip(target, self._here(), strict=True))
         self._target = target
 
     async def _dwell(self, command: Command) -> None:
@@ -167,16 +188,25 @@ class Console:
         ms = command.number("P", 0.0) or 0.0
         if ms < 0:
             raise ConsoleError(f"Invalid dwell in '{command.line}'")
-        self._pending.append(f"G4 P{ms:.0f}")
+        self._pending.append(f"G4 P{ms:.0f} ; {command.line}")
+        self._moves = self._moves or ms > 0
         self._target = self._here()
 
     async def _flush(self) -> None:
-        """The pending moves as one job: load (preflight), start, and wait for its end."""
-        if not self._pending:
+        """The pending moves as one job: load (preflight), start, and wait for its end. The preflight reads a
+        program from home, the job runs from where the effector is: the program's first move goes to that point,
+        so the checks follow the path the job will take (at run time that move has no length)."""
+        pending, moves = self._pending, self._moves
+        self._pending, self._target, self._moves = [], None, False
+        if not pending or not moves:
             return
-        program = "G90\nM83\n" + "\n".join(self._pending) + "\n"
-        self._pending, self._target = [], None
-        await self.call("load", program=program, name="console")
+        snap = self.service.snapshot
+        start = " ".join(f"{a}{v:.4f}" for a, v in zip("XYZ", self.geometry.effector_mm(snap), strict=True))
+        program = f"G90\nM83\nG1 {start} ; from where the effector is\n" + "\n".join(pending) + "\n"
+        try:
+            await self.call("load", program=program, name="console")
+        except ConsoleError as exc:
+            raise ConsoleError(_named_line(str(exc), pending, PROGRAM_HEAD_LINES)) from None
         await self.call("start")
         await self._apply_speed()
         while True:
