@@ -20,6 +20,8 @@ from tests.moonraker_util import Sandbox, Socket
 from tests.shared import GCODE
 
 BENCHY = GCODE / "benchy_prusaslicer.gcode"
+#: printer9's home in the G-code frame: the effector's home (0, 0, 1000) less the G-code origin (-125, -105, 300).
+PRINTER9_HOME = [125.0, 105.0, 700.0]
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -171,7 +173,7 @@ def test_a_console_jog_moves_through_the_planner_and_an_impossible_one_is_refuse
             reply = await ws.call("printer.gcode.script", script="G28")
             assert reply.get("result") == "ok", reply
             home = box.query(toolhead="position")["toolhead"]["position"]
-            assert home[:3] == pytest.approx(before[:3], abs=0.05)
+            assert home[:3] == pytest.approx(PRINTER9_HOME, abs=0.05)
         finally:
             await ws.close()
 
