@@ -147,7 +147,10 @@ def _configfile(ctx: Context) -> dict[str, Any]:
         "printer": {"kinematics": "winch", "max_velocity": opts.max_speed_mm_s, "max_accel": opts.max_accel_mm_s2,
                     "square_corner_velocity": opts.square_corner_velocity_mm_s},
         "virtual_sdcard": {"path": ctx.gcodes_dir or "", "on_error_gcode": ""},
-        "pause_resume": {"recover_velocity": 50.0}, "display_status": {},
+        "pause_resume": {}, "display_status": {},
+        # Built into tether's console, not macros; clients look for these sections to offer the buttons.
+        **{f"gcode_macro {name}": {"description": f"{name.upper()}: built into tether", "gcode": ""}
+           for name in ("pause", "resume", "cancel_print")},
         "extruder": {},  # tether knows no nozzle or filament diameter: no number is made up
     }
     for axis, lo, hi in zip("xyz", low, high, strict=True):

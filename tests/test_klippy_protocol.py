@@ -1,0 +1,119 @@
+"""The Klippy API's framing (JSON + 0x03) and the console's G-code parsing, against independent oracles."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from tether.daemon.klippy.framing import ETX, FrameError, Splitter, decode, encode
+from tether.daemon.klippy.gcode import Command, GcodeSyntaxError, parse_line, parse_script
+from tether.daemon.settings import SettingsError, load_settings
+from tests.e2e_util import PRINTER9, printer9_sweep_text
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**53), 2**53) | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(), lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(), inner, max_size=4),
+    max_leaves=20)
+messages = st.dictionaries(st.text(), json_values, max_size=6)
+
+
+@given(st.lists(messages, min_size=1, max_size=8), st.data())
+def test_messages_survive_any_split_of_the_stream(batch: list[dict[str, Any]], data: st.DataObject) -> None:
+    stream = b"".join(encode(m) for m in batch)
+    assert stream.count(ETX) == len(batch)  # the terminator never occurs inside a message
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=10)))
+    splitter = Splitter(1 << 20)
+    frames: list[bytes] = []
+    for start, end in zip([0, *cuts], [*cuts, len(stream)], strict=True):
+        frames += splitter.feed(stream[start:end])
+    assert [decode(f) for f in frames] == [json.loads(json.dumps(m)) for m in batch]
+
+
+@given(st.binary(max_size=200))
+def test_any_bytes_give_messages_or_a_frame_error_never_anything_else(junk: bytes) -> None:
+    splitter = Splitter(64)
+    try:
+        for frame in splitter.feed(junk):
+            assert isinstance(decode(frame), dict)
+    except FrameError as exc:
+        assert str(exc)
+
+
+def test_bad_frames_say_what_is_wrong() -> None:
+    with pytest.raises(FrameError, match="JSON object, not list"):
+        decode(b"[1, 2]")
+    with pytest.raises(FrameError, match="NaN is not a JSON number"):
+        decode(b'{"x": NaN}')
+    with pytest.raises(FrameError, match="not JSON"):
+        decode(b'{"id": 1,')
+    with pytest.raises(FrameError, match="over 16 bytes"):
+        Splitter(16).feed(b"x" * 17)
+    with pytest.raises(ValueError):
+        encode({"x": float("nan")})
+
+
+# ----- G-code --------------------------------------------------------------------------------------------------
+
+numbers = st.floats(-1e4, 1e4, allow_nan=False).map(lambda v: f"{v:.3f}")
+axes = st.dictionaries(st.sampled_from("XYZEF"), numbers, min_size=1, max_size=5)
+
+
+@given(st.sampled_from(["G0", "G1", "g1", "G92", "M220"]), axes, st.booleans(), st.sampled_from(["", " ; comment"]))
+def test_traditional_commands_spaced_or_packed(name: str, words: dict[str, str], packed: bool, tail: str) -> None:
+    text = ("" if packed else " ").join([name, *(f"{k}{v}" for k, v in words.items())]) + tail
+    command = parse_line(text)
+    assert command is not None and command.name == name.upper()
+    assert command.params == words
+    assert all(command.number(k) == pytest.approx(float(v)) for k, v in words.items())
+
+
+keys = st.from_regex(r"[A-Z][A-Z0-9_]{0,10}", fullmatch=True)
+values = st.text(st.characters(whitelist_categories=["L", "N"], whitelist_characters="._-/ "), max_size=20)
+
+
+@given(st.from_regex(r"[A-Z_]{2,8}_[A-Z]{1,8}", fullmatch=True), st.dictionaries(keys, values, max_size=4))
+def test_extended_commands_with_quoted_values(name: str, params: dict[str, str]) -> None:
+    text = " ".join([name, *(f'{k}="{v}"' for k, v in params.items())])
+    command = parse_line(text)
+    assert command == Command(name, params, "", text)
+
+
+def test_what_the_console_sends() -> None:
+    assert parse_script("G91\nG1 X10 F3000\n\n; note\nG90") == [
+        Command("G91", {}, "", "G91"), Command("G1", {"X": "10", "F": "3000"}, "", "G1 X10 F3000"),
+        Command("G90", {}, "", "G90")]
+    printing = parse_line('SDCARD_PRINT_FILE FILENAME="my part; v2.gcode"')
+    assert printing is not None and printing.params == {"FILENAME": "my part; v2.gcode"}
+    message = parse_line("M117 Layer 3 of 40")
+    assert message is not None and message.message == "Layer 3 of 40"
+    numbered = parse_line("N7 G28 X*57")
+    assert numbered is not None and numbered.name == "G28" and numbered.params == {"X": ""}
+    assert parse_line("   ") is None
+
+
+def test_bad_lines_are_named() -> None:
+    with pytest.raises(GcodeSyntaxError, match="Unable to parse 'ten' as a number for X"):
+        command = parse_line("SET_THING X=ten")
+        assert command is not None
+        command.number("X")
+    with pytest.raises(GcodeSyntaxError, match="Malformed command 'FOO=1'"):
+        parse_line("FOO=1")
+    with pytest.raises(GcodeSyntaxError, match="expected KEY=VALUE"):
+        parse_line('SET_X A="b')
+
+
+# ----- settings ------------------------------------------------------------------------------------------------
+
+
+def test_the_endpoint_is_off_by_default_and_serves_printers_only(tmp_path: Any) -> None:
+    plain = tmp_path / "p.toml"
+    plain.write_text(PRINTER9.read_text(encoding="utf-8"), encoding="utf-8")
+    assert load_settings(plain).klippy.enabled is False
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(printer9_sweep_text() + "\n[klippy]\nenabled = true\n", encoding="utf-8")
+    with pytest.raises(SettingsError, match="Klippy API serves a printer"):
+        load_settings(sweep)
