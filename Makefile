@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOCKET ?= $(CURDIR)/.demo/tether.sock
 
-.PHONY: web demo demo-can demo-spider demo-lidar demo-drone test test-loaded bench bench-smoke lint clean firmware-test firmware install fuzz check-units
+.PHONY: web demo demo-moonraker demo-can demo-spider demo-lidar demo-drone test test-loaded bench bench-smoke lint clean firmware-test firmware install fuzz check-units
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
@@ -38,6 +38,11 @@ demo-lidar: $(STAMP) web
 
 demo-drone: $(STAMP) web
 	$(DEMO) --config examples/drone.toml --program examples/drone-flight.toml
+
+# The real Moonraker (its own venv under .cache/) on tetherd --sim's printer9 through the Klippy API socket, with
+# Mainsail served against it when ../shared/clients/mainsail holds a build; benchy prints until Ctrl-C.
+demo-moonraker: $(STAMP)
+	$(BIN)/python -m tests.moonraker_util
 
 # The simulated spider: stand up, walk forward, turn left, stop walking, then stop the job (feet settle to stand).
 demo-spider: $(STAMP) web

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
+import http.server
 import json
 import os
 import shutil
@@ -17,6 +19,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -117,9 +120,9 @@ class Sandbox:
     moonraker_log: IO[bytes] | None = None
 
     @classmethod
-    def create(cls, root: Path) -> Sandbox:
+    def create(cls, root: Path, port: int | None = None) -> Sandbox:
         short = Path(tempfile.mkdtemp(prefix="mr", dir="/tmp"))  # sun_path is short: the sockets live here
-        box = cls(root, free_port(), str(short / "klippy.sock"), str(short / "tether.sock"), short)
+        box = cls(root, port or free_port(), str(short / "klippy.sock"), str(short / "tether.sock"), short)
         data = root / "printer_data"
         for folder in ("config", "gcodes", "logs", "misc"):
             (data / folder).mkdir(parents=True)
@@ -180,8 +183,8 @@ class Sandbox:
         return problems
 
     def logs(self) -> str:
-        moonraker = (self.root / "moonraker.log").read_text(errors="replace") if (self.root / "moonraker.log").exists() \
-            else ""
+        log = self.root / "moonraker.log"
+        moonraker = log.read_text(errors="replace") if log.exists() else ""
         tetherd = self.tetherd.stderr_tail(80) if self.tetherd is not None else ""
         return f"--- moonraker (last lines) ---\n{moonraker[-6000:]}\n--- tetherd ---\n{tetherd}"
 
@@ -315,3 +318,90 @@ class Socket:
         self._reader.cancel()
         await self.ws.close()
         await self.session.close()
+
+
+# ----- a web client's build, served beside Moonraker -----------------------------------------------------------
+
+
+class _ClientFiles(http.server.SimpleHTTPRequestHandler):
+    """A Mainsail or Fluidd build as it is, but for config.json: the address of this Moonraker."""
+
+    moonraker_port = 0
+
+    def do_GET(self) -> None:
+        if self.path.split("?")[0] == "/config.json":
+            body = json.dumps({"hostname": "127.0.0.1", "port": self.moonraker_port, "path": None,
+                               "instancesDB": "moonraker", "instances": []}).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+            return
+        super().do_GET()
+
+    def log_message(self, format: str, *args: Any) -> None:
+        return
+
+
+def serve_client(build: Path, moonraker_port: int) -> tuple[str, http.server.ThreadingHTTPServer]:
+    """Serve ``build`` on a free loopback port (a thread); returns its URL and the server (``shutdown()``)."""
+    handler = type("ClientFiles", (_ClientFiles,), {"moonraker_port": moonraker_port})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(handler, directory=str(build)))
+    threading.Thread(target=server.serve_forever, daemon=True, name="client-files").start()
+    return f"http://127.0.0.1:{server.server_address[1]}/", server
+
+
+# ----- make demo-moonraker -------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    """tetherd --sim on printer9 with the Klippy endpoint, the real Moonraker on it, Mainsail when its build is
+    there, and benchy printing; until Ctrl-C (or --seconds)."""
+    import argparse
+    import signal
+
+    from tests.shared import GCODE, SHARED
+
+    parser = argparse.ArgumentParser(prog="make demo-moonraker")
+    parser.add_argument("--folder", type=Path, default=REPO / ".demo" / "moonraker")
+    parser.add_argument("--port", type=int, default=7125, help="Moonraker's port on 127.0.0.1")
+    parser.add_argument("--client", type=Path, default=SHARED / "clients" / "mainsail",
+                        help="a Mainsail or Fluidd build to serve against it")
+    parser.add_argument("--seconds", type=float, help="stop after this long (default: at Ctrl-C)")
+    args = parser.parse_args(argv)
+    shutil.rmtree(args.folder, ignore_errors=True)
+    args.folder.mkdir(parents=True)
+    box = Sandbox.create(args.folder.resolve(), args.port)
+    server = None
+    try:
+        print(f"Moonraker {MOONRAKER_VERSION}: {moonraker_python().parent.parent} (installed once, cached)")
+        box.start_tetherd()
+        box.start_moonraker()
+        print(f"\ntetherd --sim on printer9: {box.tether_socket}; Klippy API socket {box.klippy_socket}")
+        print(f"Moonraker: {box.url}  (Fluidd, KlipperScreen, Home Assistant: host 127.0.0.1, port {box.port})")
+        print(f"slicer 'send to printer': OctoPrint host http://127.0.0.1:{box.port}, no API key (trusted loopback)")
+        if (args.client / "index.html").is_file():
+            url, server = serve_client(args.client, box.port)
+            print(f"{args.client.name}: {url}")
+        else:
+            print(f"(no web client build at {args.client}: pass --client FOLDER to serve Mainsail or Fluidd)")
+        benchy = GCODE / "benchy_prusaslicer.gcode"
+        if benchy.is_file():
+            status, _ = box.upload("/server/files/upload", benchy.name, benchy.read_bytes(), {"print": "true"})
+            print(f"uploaded and started {benchy.name}: HTTP {status}")
+        print("\nCtrl-C stops tetherd and Moonraker.")
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        stop.wait(args.seconds)
+    finally:
+        if server is not None:
+            server.shutdown()
+        problems = box.close()
+        print("\n".join(problems) or "stopped cleanly")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

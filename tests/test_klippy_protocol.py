@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from tests.e2e_util import PRINTER9, printer9_sweep_text
 from tether.daemon.klippy.framing import ETX, FrameError, Splitter, decode, encode
 from tether.daemon.klippy.gcode import Command, GcodeSyntaxError, parse_line, parse_script
 from tether.daemon.settings import SettingsError, load_settings
-from tests.e2e_util import PRINTER9, printer9_sweep_text
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers(-(2**53), 2**53) | st.floats(allow_nan=False, allow_infinity=False)

@@ -7,19 +7,14 @@ Moonraker; the test is skipped, naming what is missing, when the build, Chromium
 
 from __future__ import annotations
 
-import functools
-import http.server
-import json
 import os
-import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from tests.browser.harness import browser, chromium
-from tests.moonraker_util import Sandbox
+from tests.moonraker_util import Sandbox, serve_client
 from tests.shared import SHARED
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
@@ -42,27 +37,6 @@ def _missing() -> str | None:
     return None
 
 
-class _Handler(http.server.SimpleHTTPRequestHandler):
-    """The build as it is, but for config.json: this Moonraker's address."""
-
-    moonraker_port = 0
-
-    def do_GET(self) -> None:  # noqa: N802 (the standard library's name)
-        if self.path.split("?")[0] == "/config.json":
-            body = json.dumps({"hostname": "127.0.0.1", "port": self.moonraker_port, "path": None,
-                               "instancesDB": "moonraker", "instances": []}).encode()
-            self.send_response(200)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            self.wfile.write(body)
-            return
-        super().do_GET()
-
-    def log_message(self, format: str, *args: Any) -> None:
-        return
-
-
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Sandbox, str]]:
     why = _missing()
@@ -72,12 +46,8 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Sandbox, 
     try:
         box.start_tetherd()
         box.start_moonraker()
-        handler = type("Handler", (_Handler,), {"moonraker_port": box.port})
-        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
-                                                 functools.partial(handler, directory=str(mainsail_build())))
-        thread = threading.Thread(target=server.serve_forever, daemon=True)
-        thread.start()
-        yield box, f"http://127.0.0.1:{server.server_address[1]}/"
+        url, server = serve_client(mainsail_build(), box.port)
+        yield box, url
         server.shutdown()
     finally:
         box.close()

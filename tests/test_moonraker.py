@@ -254,7 +254,7 @@ def test_home_assistants_moonraker_client_follows_status_updates(box: Sandbox) -
     idle(box)
 
     async def body_() -> None:
-        class Listener(moonraker_api.MoonrakerListener):  # type: ignore[misc]
+        class Listener(moonraker_api.MoonrakerListener):  # type: ignore[misc,name-defined]
             def __init__(self) -> None:
                 self.updates: list[dict[str, Any]] = []
 
