@@ -2,22 +2,26 @@
 
 One tetherd --sim on printer9 with the Klippy endpoint on and one Moonraker on it serve the whole module; every
 test talks to Moonraker's own HTTP and WebSocket API (as Mainsail, Fluidd, a slicer or Home Assistant would) and
-checks what tether itself reports on its own socket. The tests that restart a process come last.
+checks what tether itself reports on its own socket. Mainsail, when its build is there, runs against the same
+pair in headless Chromium. The tests that restart a process come last.
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
 import statistics
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
 
+from tests.browser.harness import browser, chromium
 from tests.e2e_util import rpc_sync, run
-from tests.moonraker_util import Sandbox, Socket
-from tests.shared import GCODE
+from tests.moonraker_util import Sandbox, Socket, serve_client
+from tests.shared import GCODE, SHARED
 
 BENCHY = GCODE / "benchy_prusaslicer.gcode"
 #: printer9's home in the G-code frame: the effector's home (0, 0, 1000) less the G-code origin (-125, -105, 300).
@@ -285,6 +289,61 @@ def test_home_assistants_moonraker_client_follows_status_updates(box: Sandbox) -
     run(body_(), timeout=60)
 
 
+def mainsail_build() -> Path:
+    return Path(os.environ.get("TETHER_MAINSAIL") or SHARED / "clients" / "mainsail")
+
+
+def _missing() -> str | None:
+    if not (mainsail_build() / "index.html").is_file():
+        return (f"no Mainsail build at {mainsail_build()} (set TETHER_MAINSAIL to a folder holding a production "
+                "build's index.html)")
+    if chromium() is None:
+        return "no Chromium on this machine (Debian: apt-get install chromium)"
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        return "playwright is not installed (pip install '.[browser]')"
+    return None
+
+
+@pytest.mark.slow
+def test_mainsail_in_chromium_connects_and_its_console_jogs(box: Sandbox, tmp_path: Path) -> None:
+    """An unmodified Mainsail build (``../shared/clients/mainsail`` or $TETHER_MAINSAIL), served on loopback with
+    its config.json pointing at this Moonraker, in headless Chromium."""
+    why = _missing()
+    if why is not None:
+        pytest.skip(f"Mainsail test skipped: {why}")
+    idle(box)
+    run(_jog(box, "G28"), timeout=30)
+    url, server = serve_client(mainsail_build(), box.port)
+    try:
+        _drive_mainsail(box, url, tmp_path)
+    finally:
+        server.shutdown()
+
+
+def _drive_mainsail(box: Sandbox, url: str, tmp_path: Path) -> None:
+    with browser() as chrome:
+        page = chrome.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url)
+        box.wait("Mainsail's WebSocket", lambda: box.get("/server/info")["websocket_count"], lambda n: n >= 1,
+                 timeout=30)
+        # The dashboard shows the toolhead's x from tether's status (printer9 at home: 125 in the G-code frame).
+        page.wait_for_function("document.body.innerText.includes('125.00')", timeout=30_000)
+        # A jog typed into Mainsail's console moves tether's effector, and the dashboard follows.
+        console = page.locator("textarea").first
+        for line in ("G91", "G1 X10 F3000", "G90"):
+            console.fill(line)
+            console.press("Enter")
+            page.wait_for_timeout(300)
+        page.wait_for_function("document.body.innerText.includes('135.00')", timeout=30_000)
+        assert box.query(toolhead="position")["toolhead"]["position"][0] == pytest.approx(135.0, abs=0.05)
+        page.screenshot(path=str(tmp_path / "mainsail.png"))
+        assert not errors, f"Mainsail raised: {errors}"
+
+
 # ----- robustness (these restart processes: last) --------------------------------------------------------------
 
 
@@ -305,7 +364,9 @@ def _pings(box: Sandbox, seconds: float) -> tuple[list[float], int, int]:
 
 def test_a_client_flood_through_moonraker_leaves_tethers_socket_and_loop_alone(box: Sandbox) -> None:
     idle(box)
-    run(_jog(box, "G91\nG1 Z5 F600\nG90"), timeout=30)  # keep moving during both phases: the loop at full rate
+    # Both phases while benchy prints (the loop at its full rate, the planner busy), the baseline just before.
+    box.post("/printer/print/start?filename=benchy.gcode")
+    box.wait("printing", lambda: tether(box)["state"], lambda s: s == "running")
     baseline, base_ticks, base_late = _pings(box, 2.0)
 
     async def flood(seconds: float) -> int:
@@ -332,6 +393,8 @@ def test_a_client_flood_through_moonraker_leaves_tethers_socket_and_loop_alone(b
         return await flooding, loaded
 
     requests, (loaded, ticks, late) = run(both(), timeout=60)
+    assert tether(box)["state"] == "running"
+    idle(box)
     assert requests > 100, f"the flood sent only {requests} requests"
     # Ratios against the baseline measured just before: tether answers its own socket about as fast, and its loop
     # keeps time (its share of late ticks does not grow by more than a few percent).

@@ -99,6 +99,9 @@ class Console:
             commands = parse_script(script)
         except GcodeSyntaxError as exc:
             raise ConsoleError(str(exc)) from None
+        if any(command.name == "M112" for command in commands):  # never behind a move in progress
+            await self._estop(commands[0])
+            return
         async with self._lock:
             try:
                 for command in commands:

@@ -23,8 +23,9 @@ from tether.daemon.access import AccessPolicy, Level, Peer, allows, group_id
 from tether.daemon.klippy.console import HELP, Console, ConsoleError
 from tether.daemon.klippy.framing import FrameError, Splitter, decode, encode
 from tether.daemon.klippy.machine import Geometry
-from tether.daemon.klippy.objects import OBJECTS, Context, build_all, klippy_state
+from tether.daemon.klippy.objects import OBJECTS, Context, build_all, configfile, klippy_state
 from tether.daemon.server import bind_unix_socket, lock_socket_path
+from tether.daemon.settings import Settings
 from tether.daemon.snapshot import Snapshot
 from tether.protocol.errors import RpcError
 from tether.protocol.states import LATCHED
@@ -36,6 +37,8 @@ log = logging.getLogger(__name__)
 
 #: Requests one connection may have running at once; more are answered with an error.
 MAX_IN_FLIGHT = 64
+#: How long a built status serves queries while new snapshots arrive.
+MIN_BUILD_S = 0.05
 #: Output a peer leaves unread before it is dropped.
 MAX_UNREAD_BYTES = 8 << 20
 CONTROL = frozenset({"emergency_stop", "gcode/script", "pause_resume/pause", "pause_resume/resume",
@@ -80,9 +83,10 @@ class KlippyEndpoint:
         self._tasks: list[asyncio.Task[None]] = []
         self._lock: int | None = None
         self.path = self._resolve(service.settings.klippy.socket)
-        self._built: tuple[Snapshot | None, int, dict[str, dict[str, Any]]] | None = None
+        self._built: tuple[Snapshot | None, int, dict[str, dict[str, Any]], float] | None = None
         self._version = 0  # bumped by what the soft side changes (console modes, the print job)
         self._seen: tuple[object, str | None] | None = None
+        self._configfile: tuple[Settings, dict[str, Any]] | None = None
 
     def _resolve(self, path: str) -> str:
         return os.path.join(os.path.dirname(os.path.abspath(self.service.source)), path)
@@ -248,8 +252,10 @@ class KlippyEndpoint:
 
     def _status(self) -> dict[str, dict[str, Any]]:
         snap = self.service.core.latest
-        built = self._built
-        if built is not None and built[0] is snap and built[1] == self._version:
+        built, now = self._built, time.monotonic()
+        # A moving machine has a new snapshot every tick: a status (about a millisecond to build) is reused for
+        # MIN_BUILD_S, so a flood of queries costs tetherd at most a few percent of a core.
+        if built is not None and built[1] == self._version and (built[0] is snap or now - built[3] < MIN_BUILD_S):
             return built[2]
         status = None
         if snap is not None:
@@ -263,9 +269,13 @@ class KlippyEndpoint:
                 pass
             if job is not None:
                 job.follow(snap, progress, self.geometry.e_mm(snap))
-        objects = build_all(Context(self.service.settings, self.gcodes_dir(), self.geometry, snap, status,
-                                    self.console.modal, self.console.job))
-        self._built = (snap, self._version, objects)
+        ctx = Context(self.service.settings, self.gcodes_dir(), self.geometry, snap, status, self.console.modal,
+                      self.console.job, {})
+        if self._configfile is None or self._configfile[0] is not ctx.settings:
+            self._configfile = (ctx.settings, configfile(ctx))
+        ctx.configfile = self._configfile[1]
+        objects = build_all(ctx)
+        self._built = (snap, self._version, objects, now)
         return objects
 
     @staticmethod

@@ -51,13 +51,14 @@ class Context:
     status: m.StatusResult | None
     modal: Modal
     job: PrintJob | None
+    configfile: dict[str, Any]  # configfile(ctx), built once per settings
 
 
 def build_all(ctx: Context) -> dict[str, dict[str, Any]]:
     """Every object's fields now."""
     state, message = klippy_state(ctx.snap)
     out: dict[str, dict[str, Any]] = {"webhooks": {"state": state, "state_message": message},
-                                      "configfile": _configfile(ctx)}
+                                      "configfile": ctx.configfile}
     opts = ctx.geometry.options
     snap = ctx.snap
     if snap is None:
@@ -138,7 +139,7 @@ def _tether(ctx: Context, lengths: list[float], xyz: list[float]) -> dict[str, A
     return out
 
 
-def _configfile(ctx: Context) -> dict[str, Any]:
+def configfile(ctx: Context) -> dict[str, Any]:
     """The settings in the shape clients read them: [printer], [virtual_sdcard], per-axis sections."""
     opts = ctx.geometry.options
     low = [lo - o for lo, o in zip(opts.build_volume.min_mm, opts.origin_mm, strict=True)]
