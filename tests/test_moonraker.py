@@ -344,6 +344,54 @@ def _drive_mainsail(box: Sandbox, url: str, tmp_path: Path) -> None:
         assert not errors, f"Mainsail raised: {errors}"
 
 
+_PEER = """
+import json, os, socket, sys
+os.setgid(65534); os.setuid(65534)
+s = socket.socket(socket.AF_UNIX)
+try:
+    s.connect(sys.argv[1])
+except PermissionError:
+    print(json.dumps("no access")); sys.exit()
+out = []
+for request in ({"id": 1, "method": "info"}, {"id": 2, "method": "gcode/script", "params": {"script": "G28"}}):
+    s.sendall(json.dumps(request).encode() + b"\\x03")
+    data = b""
+    while not data.endswith(b"\\x03"):
+        data += s.recv(65536)
+    out.append(json.loads(data[:-1]))
+print(json.dumps(out))
+"""
+
+
+def test_the_klippy_socket_keeps_tethers_access_rules(box: Sandbox) -> None:
+    """Mode 0660: another user cannot connect; one who can (here the socket opened up to everyone) gets what
+    tether's settings give them, read access by default: queries yes, G-code no."""
+    if os.getuid() != 0:
+        pytest.skip("needs root, to run a peer as another user (nobody)")
+    import json
+    import subprocess
+    import sys
+
+    def peer() -> Any:
+        done = subprocess.run([sys.executable, "-c", _PEER, box.klippy_socket], capture_output=True, text=True,
+                              timeout=20, check=True)
+        return json.loads(done.stdout)
+
+    folder = Path(box.klippy_socket).parent
+    assert oct(os.stat(box.klippy_socket).st_mode & 0o777) == "0o660"
+    folder_mode = os.stat(folder).st_mode & 0o777
+    os.chmod(folder, 0o755)
+    try:
+        assert peer() == "no access"
+        os.chmod(box.klippy_socket, 0o666)
+        info, script = peer()
+    finally:
+        os.chmod(box.klippy_socket, 0o660)
+        os.chmod(folder, folder_mode)
+    assert info["result"]["state"] == "ready"
+    assert "needs control access" in script["error"]["message"], script
+
+
 # ----- robustness (these restart processes: last) --------------------------------------------------------------
 
 
@@ -398,7 +446,7 @@ def test_a_client_flood_through_moonraker_leaves_tethers_socket_and_loop_alone(b
     assert requests > 100, f"the flood sent only {requests} requests"
     # Ratios against the baseline measured just before: tether answers its own socket about as fast, and its loop
     # keeps time (its share of late ticks does not grow by more than a few percent).
-    assert statistics.median(loaded) < 10 * statistics.median(baseline) + 0.05, (baseline, loaded)
+    assert statistics.median(loaded) < 10 * statistics.median(baseline), (baseline, loaded)
     assert late / max(ticks, 1) <= base_late / max(base_ticks, 1) + 0.05, (base_ticks, base_late, ticks, late)
 
 

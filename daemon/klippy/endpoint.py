@@ -271,7 +271,8 @@ class KlippyEndpoint:
                 job.follow(snap, progress, self.geometry.e_mm(snap))
         ctx = Context(self.service.settings, self.gcodes_dir(), self.geometry, snap, status, self.console.modal,
                       self.console.job, {})
-        if self._configfile is None or self._configfile[0] is not ctx.settings:
+        if self._configfile is None or self._configfile[0] is not ctx.settings:  # a reload: geometry may differ
+            self.geometry = self.console.geometry = ctx.geometry = Geometry(ctx.settings)
             self._configfile = (ctx.settings, configfile(ctx))
         ctx.configfile = self._configfile[1]
         objects = build_all(ctx)
