@@ -169,7 +169,7 @@ def test_a_console_jog_moves_through_the_planner_and_an_impossible_one_is_refuse
             assert max(abs(a - b) for a, b in zip(cables_after, cables_before, strict=True)) > 1.0
 
             reply = await ws.call("printer.gcode.script", script="G91\nG1 Z-5000 F3000\nG90")
-            assert "error" in reply and "line" in reply["error"]["message"], reply
+            assert "error" in reply and "G1 Z-5000 F3000" in reply["error"]["message"], reply  # the typed line
             await ws.until("the refusal on the console",
                            lambda: any(line.startswith("!!") and "line" in line for line in ws.console()))
             assert box.query(toolhead="position")["toolhead"]["position"] == pytest.approx(after, abs=0.05)
@@ -199,6 +199,22 @@ def test_a_slicer_uploads_and_prints_the_octoprint_way(box: Sandbox) -> None:
     box.wait("cancelled", lambda: box.query(print_stats="state")["print_stats"]["state"],
              lambda s: s == "cancelled")
     idle(box)
+
+
+def test_a_short_print_runs_to_its_end(box: Sandbox) -> None:
+    idle(box)
+    # A square near home (printer9's effector rests at Z 700 in the G-code frame): a few seconds of motion.
+    program = b"G21\nG90\nM83\nG1 X120 Y100 Z700 F6000\nG1 X140 Y100 E1.0 F3000\nG1 X140 Y120 E1.0\n"
+    status, body = box.upload("/server/files/upload", "square.gcode", program, {"print": "true"})
+    assert status in (200, 201), body
+    done = box.wait("print_stats complete", lambda: box.query(print_stats=None, virtual_sdcard=None),
+                    lambda s: s["print_stats"]["state"] == "complete", timeout=60)
+    assert done["virtual_sdcard"]["progress"] == 1.0
+    assert done["print_stats"]["filament_used"] == pytest.approx(2.0, abs=0.05)
+    assert done["print_stats"]["print_duration"] > 0
+    assert tether(box)["state"] == "idle" and tether(box)["job"] is None
+    box.wait("the job in Moonraker's history", lambda: box.get("/server/history/list?limit=1")["jobs"],
+             lambda jobs: jobs and jobs[0]["filename"] == "square.gcode" and jobs[0]["status"] == "completed")
 
 
 def test_a_refused_program_names_its_line_on_the_console(box: Sandbox) -> None:
