@@ -27,7 +27,8 @@ BENCHY = GCODE / "benchy_prusaslicer.gcode"
 #: printer9's home in the G-code frame: the effector's home (0, 0, 1000) less the G-code origin (-125, -105, 300).
 PRINTER9_HOME = [125.0, 105.0, 700.0]
 
-pytestmark = pytest.mark.timeout(300)
+# The first test's setup may install Moonraker into its cached venv (a minute or two, once per version).
+pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
