@@ -151,7 +151,7 @@ class Sandbox:
                                  self.tether_socket, "--sim"], stdin=subprocess.DEVNULL, stdout=stderr_file,
                                 stderr=stderr_file, cwd=self.root, env=environ)
         self.tetherd = Daemon(self.tether_socket, settings, stderr_path, proc, stderr_file)
-        wait_ready(self.tetherd)
+        wait_ready(self.tetherd, READY_TIMEOUT_S)
         return self.tetherd
 
     def start_moonraker(self) -> subprocess.Popen[bytes]:

@@ -52,6 +52,14 @@ def tether(box: Sandbox) -> dict[str, Any]:
     return result
 
 
+def benchy(box: Sandbox) -> str:
+    """benchy in Moonraker's gcodes folder (uploaded through Moonraker when a test before has not)."""
+    if not (box.gcodes / "benchy.gcode").is_file():
+        status, body = box.upload("/server/files/upload", "benchy.gcode", BENCHY.read_bytes())
+        assert status in (200, 201), body
+    return "benchy.gcode"
+
+
 def idle(box: Sandbox) -> None:
     """Leave the printer as the next test expects it: no print, no e-stop."""
     state = tether(box)["state"]
@@ -268,6 +276,39 @@ def test_emergency_stop_from_moonraker_latches_tether_and_firmware_restart_clear
     box.wait_klippy("ready", timeout=10)
 
 
+def test_a_fault_mid_print_reaches_the_console_and_print_stats(box: Sandbox) -> None:
+    """The relay's link vanishing mid-print (its simulator's fault): tether faults, and Moonraker's clients see
+    why: the console line, print_stats in error with the reason, Klipper's shutdown state."""
+    idle(box)
+
+    async def body_() -> None:
+        ws = await Socket.open(box)
+        try:
+            await ws.call("printer.objects.subscribe", objects={"print_stats": ["state", "message"]})
+            reply = await ws.call("printer.print.start", filename=benchy(box))
+            assert reply.get("result") == "ok", reply
+            await ws.until("printing", lambda: ws.latest("print_stats", "state") == "printing")
+            reply_ = rpc_sync(box.tether_socket, "sim.inject", {"transport": "winches", "fault": "vanish"})
+            assert "result" in reply_, reply_
+            await ws.until("the fault on the console",
+                           lambda: any(line.startswith("!! tether fault") and "winches" in line
+                                       for line in ws.console()))
+            await ws.until("print_stats in error", lambda: ws.latest("print_stats", "state") == "error")
+            assert "winches" in ws.latest("print_stats", "message")
+        finally:
+            await ws.close()
+
+    try:
+        run(body_(), timeout=60)
+        assert tether(box)["state"] == "fault"
+        box.wait_klippy("shutdown", timeout=10)
+    finally:
+        rpc_sync(box.tether_socket, "sim.inject", {"transport": "winches", "fault": "clear"})
+        box.wait("FIRMWARE_RESTART accepted once the link is back",
+                 lambda: box.http("POST", "/printer/firmware_restart", b"")[0], lambda code: code == 200)
+        idle(box)
+
+
 @pytest.mark.filterwarnings("ignore:float parameter 'receive_timeout' is deprecated:DeprecationWarning")
 def test_home_assistants_moonraker_client_follows_status_updates(box: Sandbox) -> None:
     moonraker_api = pytest.importorskip("moonraker_api", reason="Home Assistant's moonraker-api client is "
@@ -430,7 +471,7 @@ def _pings(box: Sandbox, seconds: float) -> tuple[list[float], int, int]:
 def test_a_client_flood_through_moonraker_leaves_tethers_socket_and_loop_alone(box: Sandbox) -> None:
     idle(box)
     # Both phases while benchy prints (the loop at its full rate, the planner busy), the baseline just before.
-    box.post("/printer/print/start?filename=benchy.gcode")
+    box.post(f"/printer/print/start?filename={benchy(box)}")
     box.wait("printing", lambda: tether(box)["state"], lambda s: s == "running")
     baseline, base_ticks, base_late = _pings(box, 2.0)
 
