@@ -278,7 +278,8 @@ def test_emergency_stop_from_moonraker_latches_tether_and_firmware_restart_clear
 
 def test_a_fault_mid_print_reaches_the_console_and_print_stats(box: Sandbox) -> None:
     """The relay's link vanishing mid-print (its simulator's fault): tether faults, and Moonraker's clients see
-    why: the console line, print_stats in error with the reason, Klipper's shutdown state."""
+    why: the console line, print_stats in error with the reason, Klipper's shutdown state; once the link is back,
+    FIRMWARE_RESTART clears the fault and RESUME continues the print."""
     idle(box)
 
     async def body_() -> None:
@@ -304,9 +305,19 @@ def test_a_fault_mid_print_reaches_the_console_and_print_stats(box: Sandbox) -> 
         box.wait_klippy("shutdown", timeout=10)
     finally:
         rpc_sync(box.tether_socket, "sim.inject", {"transport": "winches", "fault": "clear"})
-        box.wait("FIRMWARE_RESTART accepted once the link is back",
-                 lambda: box.http("POST", "/printer/firmware_restart", b"")[0], lambda code: code == 200)
-        idle(box)
+    box.wait("FIRMWARE_RESTART accepted once the link is back",
+             lambda: box.http("POST", "/printer/firmware_restart", b"")[0], lambda code: code == 200)
+    box.wait_klippy("ready", timeout=10)
+    # tether kept the job through the fault: RESUME continues it where it stopped (Klipper's could not).
+    assert tether(box)["state"] == "ready" and tether(box)["job"]["name"] == "benchy.gcode"
+    box.post("/printer/print/resume")
+    box.wait("printing again", lambda: box.query(print_stats="state")["print_stats"]["state"],
+             lambda state: state == "printing")
+    assert tether(box)["state"] == "running"
+    box.post("/printer/print/cancel")
+    box.wait("cancelled", lambda: box.query(print_stats="state")["print_stats"]["state"],
+             lambda state: state == "cancelled")
+    idle(box)
 
 
 @pytest.mark.filterwarnings("ignore:float parameter 'receive_timeout' is deprecated:DeprecationWarning")

@@ -379,8 +379,9 @@ class Console:
         if snap.state not in (State.PAUSED, State.READY) or snap.job is None:
             raise ConsoleError("Print is not paused, resume aborted")
         await self.call("resume")
-        if self.job is not None and self.job.active:
-            self.job.state = "printing"
+        if self.job is not None and snap.job.id == self.job.job_id:
+            # tether keeps a job through a fault: unlike Klipper's, a print in error continues where it stopped.
+            self.job.state, self.job.message = "printing", ""
 
     async def cancel(self) -> None:
         snap = self.service.snapshot
@@ -391,6 +392,8 @@ class Console:
         if self.job is not None:
             self.job.cancel_requested = True
         await self.call("stop")
+        if self.job is not None and snap.job.id == self.job.job_id and not self.job.active:
+            self.job.state = "cancelled"  # a print in error, loaded again after the fault was cleared
 
     async def _restart(self, command: Command) -> None:
         snap = self.service.snapshot

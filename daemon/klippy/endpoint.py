@@ -186,6 +186,12 @@ class KlippyEndpoint:
             if request_id is not None:
                 client.send({"id": request_id, "error": {"error": "WebRequestError", "message": exc.message}})
             return
+        except Exception as exc:  # a bug: Moonraker waits for every reply, so one is sent all the same
+            log.exception("klippy request failed")
+            if request_id is not None:
+                client.send({"id": request_id, "error": {"error": "InternalError",
+                                                         "message": f"tether: internal error: {exc}"}})
+            return
         if request_id is not None:
             client.send({"id": request_id, "result": result})
 
