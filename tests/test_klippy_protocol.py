@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Any
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.e2e_util import PRINTER9, printer9_sweep_text
+from tether.daemon.klippy.console import Console
 from tether.daemon.klippy.framing import ETX, FrameError, Splitter, decode, encode
 from tether.daemon.klippy.gcode import Command, GcodeSyntaxError, parse_line, parse_script
+from tether.daemon.klippy.machine import Geometry
 from tether.daemon.settings import SettingsError, load_settings
+from tether.daemon.snapshot import Snapshot
+from tether.protocol.states import State
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers(-(2**53), 2**53) | st.floats(allow_nan=False, allow_infinity=False)
@@ -117,3 +122,67 @@ def test_the_endpoint_is_off_by_default_and_serves_printers_only(tmp_path: Any) 
     sweep.write_text(printer9_sweep_text() + "\n[klippy]\nenabled = true\n", encoding="utf-8")
     with pytest.raises(SettingsError, match="Klippy API serves a printer"):
         load_settings(sweep)
+
+
+# ----- the console's moves -------------------------------------------------------------------------------------
+
+
+class _Printer:
+    """What the console needs of the service: printer9's settings, a machine at rest at home, and the calls it
+    makes (the programs it loads)."""
+
+    def __init__(self) -> None:
+        self.settings = load_settings(PRINTER9)
+        self.source = str(PRINTER9)
+        names = list(self.settings.axes)
+        home = [float(self.settings.axes[n].limits().home) for n in names]
+        self.snapshot = Snapshot(1, 0.0, 0, State.IDLE, None, True, True, home, [0.0] * len(names),
+                                 [None] * len(names), [None] * len(names), None, (0.0, 0.0, 0.0), 1.0,
+                                 {"trims_mm": {}}, {}, [], 250.0)
+        self.programs: list[str] = []
+
+    async def call(self, method: str, params: dict[str, Any]) -> Any:
+        if method == "load":
+            self.programs.append(params["program"])
+        return None
+
+
+#: printer9's home in the G-code frame (the effector's home less the G-code origin).
+HOME = (125.0, 105.0, 700.0)
+moves = st.lists(st.one_of(
+    st.sampled_from(["G90", "G91"]),
+    st.tuples(st.just("G1"), st.dictionaries(st.sampled_from("XYZ"), st.integers(-50, 50), min_size=1)),
+    st.tuples(st.just("G92"), st.dictionaries(st.sampled_from("XYZ"), st.integers(-50, 50), min_size=1))),
+    min_size=1, max_size=8)
+
+
+@given(moves)
+@settings(max_examples=40, deadline=None)
+def test_a_scripts_moves_end_where_absolute_relative_and_g92_say(script: list[Any]) -> None:
+    """An independent reckoning of G90/G91/G92 against the one program the console builds for the script."""
+    position, origin, absolute = list(HOME), [0.0, 0.0, 0.0], True
+    lines = []
+    for item in script:
+        if isinstance(item, str):
+            absolute = item == "G90"
+            lines.append(item)
+            continue
+        name, words = item
+        for axis, value in words.items():
+            i = "XYZ".index(axis)
+            if name == "G92":
+                origin[i] = position[i] - value
+            else:
+                position[i] = value + origin[i] if absolute else position[i] + value
+        lines.append(f"{name} " + " ".join(f"{a}{v}" for a, v in words.items()))
+    printer = _Printer()
+    console = Console(printer, Geometry(printer.settings), lambda: None, lambda line: None)  # type: ignore[arg-type]
+    asyncio.run(console.run("\n".join(lines)))
+    if max(abs(p - h) for p, h in zip(position, HOME, strict=True)) < 1e-3 and not printer.programs:
+        return  # nothing moved (or it all came back): no job
+    assert len(printer.programs) == 1  # the whole script is one job
+    program = printer.programs[0].splitlines()
+    assert program[:2] == ["G90", "M83"]
+    last = parse_line([line for line in program if line.startswith("G1")][-1])
+    assert last is not None
+    assert [last.number(a) for a in "XYZ"] == pytest.approx(position, abs=1e-3)

@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 POLL_S = 0.02
 #: Commands that move the machine (a job of their own).
 MOTION = frozenset({"G0", "G1", "G28", "G4"})
+#: Commands that only change how the next moves read: they join the moves around them in one job.
+MODAL = frozenset({"G90", "G91", "M82", "M83", "G92"})
 HEATERS = frozenset({"M104", "M109", "M140", "M190", "M106", "M107", "M141", "M191", "TEMPERATURE_WAIT",
                      "SET_HEATER_TEMPERATURE"})
 HELP = {
@@ -111,7 +113,7 @@ class Console:
                 self._pending, self._target, self._moves = [], None, False
 
     async def _one(self, command: Command) -> None:
-        if command.name not in MOTION:
+        if command.name not in MOTION and command.name not in MODAL:
             await self._flush()  # what came before runs first, in order
         handler = self._handlers.get(command.name)
         if handler is None:
