@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+from dataclasses import replace
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -186,3 +188,22 @@ def test_a_scripts_moves_end_where_absolute_relative_and_g92_say(script: list[An
     last = parse_line([line for line in program if line.startswith("G1")][-1])
     assert last is not None
     assert [last.number(a) for a in "XYZ"] == pytest.approx(position, abs=1e-3)
+
+
+@given(st.tuples(*[st.floats(-200.0, 200.0)] * 3), st.tuples(*[st.floats(-100.0, 100.0)] * 3))
+@settings(max_examples=30, deadline=None)
+def test_position_and_speed_from_the_cables(offset: tuple[float, float, float],
+                                            velocity: tuple[float, float, float]) -> None:
+    """toolhead.position and motion_report.live_velocity from cable lengths and speeds, against the geometry's
+    own inverse kinematics (lengths at a point, and their rate of change by a finite difference)."""
+    printer = _Printer()
+    geometry = Geometry(printer.settings)
+    cables = geometry.options.geometry()
+    point = np.array(geometry.options.home_mm) + np.array(offset)
+    dt_s = 1e-5
+    before = cables.lengths(point[None, :])[0]
+    after = cables.lengths((point + np.array(velocity) * dt_s)[None, :])[0]
+    snap = replace(printer.snapshot, position=[*before, 0.0], velocity=[*((after - before) / dt_s), 0.0])
+    effector = geometry.effector_mm(snap)
+    assert effector == pytest.approx(point - np.array(geometry.options.origin_mm), abs=1e-6)
+    assert geometry.speed_mm_s(snap, effector) == pytest.approx(float(np.linalg.norm(velocity)), rel=1e-3, abs=1e-3)

@@ -250,7 +250,8 @@ class KlippyEndpoint:
         state, message = klippy_state(self.service.core.latest)
         return {"state": state, "state_message": message, "hostname": socket.gethostname(),
                 "software_version": f"tether-{version('tether')}", "cpu_info": f"{os.cpu_count()} cores",
-                "klipper_path": os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                # tether's own folder (Moonraker serves its docs/ when there is one)
+                "klipper_path": os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                 "python_path": sys.executable, "config_file": os.path.abspath(self.service.source),
                 "process_id": os.getpid(), "user_id": os.getuid(), "group_id": os.getgid(), "app": "tether"}
 

@@ -42,6 +42,14 @@ class Geometry:
         result: np.ndarray = machine - self.origin_mm
         return result
 
+    def speed_mm_s(self, snap: Snapshot, effector_mm: np.ndarray) -> float:
+        """The effector's speed from the cables' speeds (least squares through the same Jacobian as the forward
+        kinematics: a cable shortens as fast as the effector moves toward its anchor)."""
+        rates = np.array([snap.velocity[i] for i in self.cable_index])
+        jacobian = -self._cables.directions(effector_mm + self.origin_mm)
+        velocity, *_ = np.linalg.lstsq(jacobian, rates, rcond=None)
+        return float(np.linalg.norm(velocity))
+
     def e_mm(self, snap: Snapshot) -> float:
         return snap.position[self.extruder_index] if self.extruder_index is not None else 0.0
 

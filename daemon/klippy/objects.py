@@ -7,7 +7,6 @@ temperature panel for a printer whose ``heaters.available_heaters`` is empty.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -65,10 +64,10 @@ def build_all(ctx: Context) -> dict[str, dict[str, Any]]:
         xyz, e_mm, speed_mm_s = [0.0, 0.0, 0.0], 0.0, 0.0
         lengths: list[float] = []
     else:
-        xyz = list(ctx.geometry.effector_mm(snap))
+        effector = ctx.geometry.effector_mm(snap)
+        xyz = [float(v) for v in effector]
         e_mm = ctx.geometry.e_mm(snap)
-        speed_mm_s = math.sqrt(sum(
-            snap.velocity[i] ** 2 for i in ctx.geometry.cable_index)) / math.sqrt(len(ctx.geometry.cable_index))
+        speed_mm_s = ctx.geometry.speed_mm_s(snap, effector)
         lengths = ctx.geometry.lengths_mm(snap)
     job, modal = ctx.job, ctx.modal
     printing = job is not None and job.active
