@@ -6,14 +6,14 @@ For each stressor in turn, a fresh tetherd --sim prints on the simulated printer
 runs; root's e-stop ends the phase. The peer, in the same run and under the same stressor, is a bare loop: an
 asyncio.sleep loop at 250 Hz in a process of its own, timed against the same absolute deadlines. For both: ticks
 missed (deadlines skipped, or for the bare loop more than a period late), late ticks (a quarter period or more),
-p99 and max lateness as a share of the period. For tetherd also link faults and the e-stop's latency in ticks
-(request written to reply read, over the period).
+p99 and max lateness as a share of the period. For tetherd also link faults and the e-stop's latency in ticks, from
+connecting to the drives cut (the core's own stamp) and to the reply read, over the period.
 
 Stressors: (a) load and preflight of the Benchy (89k lines), then print it; (b) one client pipelining 2,000
 status requests, again and again; (c) 20 clients flooding requests; (d) 256 idle connections from a read-only
 peer (uid 65534), then root's e-stop; (e) a 10 GB sparse file loaded; (f) 8 tether-web pages; (g) two
 CPU-bound processes at nice 0, with and without the realtime option. Then the idle line: the CPU of tetherd's
-whole process tree, idle and printing.
+own processes and, apart, of the simulators, idle and printing.
 """
 
 from __future__ import annotations
@@ -35,10 +35,10 @@ from pathlib import Path
 from typing import Any
 
 from bench.common import tree_cpu_s
+from tests.shared import BENCHY
 from tether.protocol.client import Client, ConnectError
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCHY = ROOT.parent / "shared" / "fixtures" / "gcode" / "benchy_prusaslicer.gcode"
 RATE_HZ = 250.0
 PERIOD_S = 1.0 / RATE_HZ
 READ_ONLY_UID = 65534
@@ -250,10 +250,11 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
         await client.call("load", {"path": str(program)}, timeout=120)
         await client.call("start")
         await stress
-        sent = time.perf_counter()  # as `tetherctl estop` does: a connection of its own
+        sent = time.monotonic()  # as `tetherctl estop` does: a connection of its own
         async with await Client.connect(rig.path) as root:
             estop = await root.call("estop", {"reason": "bench"}, timeout=10)
-        estop_ticks = (time.perf_counter() - sent) / PERIOD_S
+            replied = time.monotonic()
+        stopped = estop["state"] == "estop"
         status = await client.call("status")
         await client.close()
         held = getattr(rig, "held_by", None)
@@ -265,7 +266,10 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
         loop = status["loop"]
         return {"name": phase.name, "missed": loop["skipped_ticks"], "late": loop["late_ticks"],
                 "p99": loop["lateness_p99_us"] / (PERIOD_S * 1e4), "max": loop["lateness_max_us"] / (PERIOD_S * 1e4),
-                "faults": rig.faults(), "estop": estop_ticks if estop["state"] == "estop" else float("nan"),
+                "faults": rig.faults(),
+                # From connecting to the drives cut (the core's clock is this host's), and to the reply.
+                "estop": (estop["cut_at_s"] - sent) / PERIOD_S if stopped else float("nan"),
+                "reply": (replied - sent) / PERIOD_S if stopped else float("nan"),
                 "peer": peer}
     finally:
         if bare.poll() is None:
@@ -273,24 +277,32 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
         rig.close()
 
 
-async def idle_cpu(vase: Path, seconds: float) -> tuple[float, float]:
-    """Share of one core that tetherd's process tree takes, idle and printing the vase."""
+SIMULATORS = "tether.daemon.simulator_process"
+
+
+async def idle_cpu(vase: Path, seconds: float) -> dict[str, tuple[float, float]]:
+    """Share of one core that tetherd's own processes (daemon, core, preflight worker) and, apart, the simulators
+    standing for the devices take, idle and printing the vase."""
     folder = Path(tempfile.mkdtemp(prefix="ti", dir="/tmp"))
     rig = Rig(folder, seconds, False, vase.parent)
     try:
         client = await rig.ready()
-        await asyncio.sleep(1.0)  # past start-up, resting
-        shares = []
+        await asyncio.sleep(3.0)  # past start-up (the preflight worker's imports), resting
+        shares: dict[str, list[float]] = {"tetherd": [], "simulators": []}
         for step in ("idle", "printing"):
             if step == "printing":
                 await client.call("load", {"path": str(vase)}, timeout=60)
                 await client.call("start")
                 await asyncio.sleep(0.5)
-            before, t0 = tree_cpu_s(rig.process.pid), time.monotonic()
+            pid = rig.process.pid
+            all_before, own_before, t0 = tree_cpu_s(pid), tree_cpu_s(pid, SIMULATORS), time.monotonic()
             await asyncio.sleep(seconds)
-            shares.append((tree_cpu_s(rig.process.pid) - before) / (time.monotonic() - t0))
+            elapsed = time.monotonic() - t0
+            own = tree_cpu_s(pid, SIMULATORS) - own_before
+            shares["tetherd"].append(own / elapsed)
+            shares["simulators"].append((tree_cpu_s(pid) - all_before - own) / elapsed)
         await client.close()
-        return shares[0], shares[1]
+        return {name: (idle, printing) for name, (idle, printing) in shares.items()}
     finally:
         rig.close()
 
@@ -313,17 +325,19 @@ async def main(seconds: float, smoke: bool) -> None:
     if smoke:
         phases = [PHASES[0], PHASES[2]]
     print(f"printer9 --sim at {RATE_HZ:g} Hz, {seconds:g} s a phase; peer: a bare asyncio.sleep loop in the same run")
-    print(f"{'stressor':<32}{'missed':>7}{'late':>6}{'p99':>7}{'max':>8}{'faults':>7}{'e-stop':>8}   |"
+    print(f"{'stressor':<32}{'missed':>7}{'late':>6}{'p99':>7}{'max':>8}{'faults':>7}{'e-stop':>8}{'reply':>8}   |"
           f"{'peer missed':>12}{'late':>6}{'p99':>7}{'max':>8}")
     for phase in phases:
         row = await run_phase(phase, seconds, vase)
         peer = row["peer"]
         print(f"{row['name']:<32}{row['missed']:>7}{row['late']:>6}{row['p99']:>6.0f}%{row['max']:>7.0f}%"
-              f"{row['faults']:>7}{row['estop']:>6.2f} t   |{peer['skipped']:>12}{peer['late']:>6}"
+              f"{row['faults']:>7}{row['estop']:>6.2f} t{row['reply']:>6.2f} t   |"
+              f"{peer['skipped']:>12}{peer['late']:>6}"
               f"{peer['p99_us'] / (PERIOD_S * 1e4):>6.0f}%{peer['max_us'] / (PERIOD_S * 1e4):>7.0f}%")
-    idle, printing = await idle_cpu(vase, 2.0 if smoke else 5.0)
-    print(f"tetherd's processes (daemon, core, preflight worker, simulators): idle {idle:.1%} of a core, "
-          f"printing {printing:.1%}")
+    cpu = await idle_cpu(vase, 2.0 if smoke else 5.0)
+    (idle, printing), (sim_idle, sim_printing) = cpu["tetherd"], cpu["simulators"]
+    print(f"tetherd (daemon, core, preflight worker): idle {idle:.1%} of a core, printing {printing:.1%}; "
+          f"the simulators standing for the devices: idle {sim_idle:.1%}, printing {sim_printing:.1%}")
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ from tether.daemon.loop import MotionLoop, TickInfo
 from tether.daemon.machine import MOTION, Machine, NotAtRest, WireBudgetExceeded, nan_to_none
 from tether.daemon.settings import Settings
 from tether.daemon.snapshot import JobView, Snapshot
-from tether.daemon.spawn import become_child
+from tether.daemon.spawn import become_child, renice
 from tether.daemon.state import Event, IllegalTransition, State, allowed_events
 from tether.daemon.transports.base import TransportError
 from tether.planners.base import Job, JobError
@@ -253,9 +253,10 @@ class Core:
         self.machine.fault(reason)
         return self.machine.state.state
 
-    def _estop(self, reason: str) -> tuple[State, State]:
+    def _estop(self, reason: str) -> tuple[State, State, float]:
         previous = self.machine.state.state
-        return previous, self.machine.estop(reason)
+        state = self.machine.estop(reason)
+        return previous, state, time.monotonic()  # the transports have their e-stop: the drives are cut
 
     def _begin(self, job: Job) -> JobView:
         machine = self.machine
@@ -411,6 +412,7 @@ async def _main(sock: socket.socket) -> None:
     _, settings, source, realtime_priority = await channel.receive()
     assert isinstance(settings, Settings)
     logging.getLogger("tether").setLevel(settings.logging.level)
+    log.info("real-time core: %s", renice(settings.loop.core_nice))
     if realtime_priority:
         log.info("real-time core: %s", make_realtime(realtime_priority))
     try:
