@@ -36,6 +36,8 @@ from tests.e2e_util import CLEARED_ENV, PRINTER9, REPO, Daemon, wait_ready
 
 MOONRAKER_VERSION = "0.11.0"
 CACHE = REPO / ".cache"
+#: Third-party web clients for the tests (test material, not part of tether): the shared folder beside the clone.
+MAINSAIL = REPO.parent / "shared" / "clients" / "mainsail"
 #: How long Moonraker may take to start and find its printer ready.
 READY_TIMEOUT_S = 60.0
 
@@ -361,12 +363,12 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import signal
 
-    from tests.shared import GCODE, SHARED
+    from tests.shared import BENCHY
 
     parser = argparse.ArgumentParser(prog="make demo-moonraker")
     parser.add_argument("--folder", type=Path, default=REPO / ".demo" / "moonraker")
     parser.add_argument("--port", type=int, default=7125, help="Moonraker's port on 127.0.0.1")
-    parser.add_argument("--client", type=Path, default=SHARED / "clients" / "mainsail",
+    parser.add_argument("--client", type=Path, default=MAINSAIL,
                         help="a Mainsail or Fluidd build to serve against it")
     parser.add_argument("--seconds", type=float, help="stop after this long (default: at Ctrl-C)")
     args = parser.parse_args(argv)
@@ -386,10 +388,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.client.name}: {url}")
         else:
             print(f"(no web client build at {args.client}: pass --client FOLDER to serve Mainsail or Fluidd)")
-        benchy = GCODE / "benchy_prusaslicer.gcode"
-        if benchy.is_file():
-            status, _ = box.upload("/server/files/upload", benchy.name, benchy.read_bytes(), {"print": "true"})
-            print(f"uploaded and started {benchy.name}: HTTP {status}")
+        status, _ = box.upload("/server/files/upload", BENCHY.name, BENCHY.read_bytes(), {"print": "true"})
+        print(f"uploaded and started {BENCHY.name}: HTTP {status}")
         print("\nCtrl-C stops tetherd and Moonraker.")
         stop = threading.Event()
         signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -20,10 +20,9 @@ import pytest
 
 from tests.browser.harness import browser, chromium
 from tests.e2e_util import rpc_sync, run
-from tests.moonraker_util import Sandbox, Socket, serve_client
-from tests.shared import GCODE, SHARED
+from tests.moonraker_util import MAINSAIL, Sandbox, Socket, serve_client
+from tests.shared import BENCHY
 
-BENCHY = GCODE / "benchy_prusaslicer.gcode"
 #: printer9's home in the G-code frame: the effector's home (0, 0, 1000) less the G-code origin (-125, -105, 300).
 PRINTER9_HOME = [125.0, 105.0, 700.0]
 
@@ -359,7 +358,7 @@ def test_home_assistants_moonraker_client_follows_status_updates(box: Sandbox) -
 
 
 def mainsail_build() -> Path:
-    return Path(os.environ.get("TETHER_MAINSAIL") or SHARED / "clients" / "mainsail")
+    return Path(os.environ.get("TETHER_MAINSAIL") or MAINSAIL)
 
 
 def _missing() -> str | None:
