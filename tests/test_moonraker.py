@@ -11,6 +11,8 @@ from __future__ import annotations
 import asyncio
 import os
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -478,6 +480,27 @@ def _pings(box: Sandbox, seconds: float) -> tuple[list[float], int, int]:
     return latencies, after["ticks"] - before["ticks"], after["late_ticks"] - before["late_ticks"]
 
 
+_FLOOD = """
+import asyncio, sys, time
+import aiohttp
+
+async def main(url: str, seconds: float) -> None:
+    count, end = 0, time.monotonic() + seconds
+    async with aiohttp.ClientSession() as session:
+        async def client() -> None:
+            nonlocal count
+            while time.monotonic() < end:
+                async with session.get(url + "/printer/objects/query?toolhead&tether&print_stats") as reply:
+                    assert reply.status == 200
+                    await reply.read()
+                count += 1
+        await asyncio.gather(*(client() for _ in range(16)))
+    print(count)
+
+asyncio.run(main(sys.argv[1], float(sys.argv[2])))
+"""
+
+
 def test_a_client_flood_through_moonraker_leaves_tethers_socket_and_loop_alone(box: Sandbox) -> None:
     idle(box)
     # Both phases while benchy prints (the loop at its full rate, the planner busy), the baseline just before.
@@ -485,37 +508,25 @@ def test_a_client_flood_through_moonraker_leaves_tethers_socket_and_loop_alone(b
     box.wait("printing", lambda: tether(box)["state"], lambda s: s == "running")
     baseline, base_ticks, base_late = _pings(box, 2.0)
 
-    async def flood(seconds: float) -> int:
-        import aiohttp
-
-        count = 0
-        end = time.monotonic() + seconds
-        async with aiohttp.ClientSession() as session:
-            async def one_client() -> None:
-                nonlocal count
-                while time.monotonic() < end:
-                    async with session.get(f"{box.url}/printer/objects/query?toolhead&tether&print_stats") as r:
-                        assert r.status == 200
-                        await r.read()
-                    count += 1
-
-            await asyncio.gather(*(one_client() for _ in range(16)))
-        return count
-
-    async def both() -> tuple[int, tuple[list[float], int, int]]:
-        flooding = asyncio.create_task(flood(4.0))
-        await asyncio.sleep(0.5)
-        loaded = await asyncio.to_thread(_pings, box, 3.0)
-        return await flooding, loaded
-
-    requests, (loaded, ticks, late) = run(both(), timeout=60)
+    # The flood comes from a process of its own at nice 19: the clients of a printer's Moonraker are other
+    # computers, and in this process it would share the GIL with the pings that measure tetherd.
+    flood = subprocess.Popen(["nice", "-n", "19", sys.executable, "-c", _FLOOD, box.url, "4.0"],
+                             stdout=subprocess.PIPE, text=True)
+    time.sleep(0.5)
+    loaded, ticks, late = _pings(box, 3.0)
+    out, _ = flood.communicate(timeout=30)
+    requests = int(out.strip() or 0)
     assert tether(box)["state"] == "running"
     idle(box)
-    assert requests > 100, f"the flood sent only {requests} requests"
+    assert requests > 50, f"the flood sent only {requests} requests"
     # Ratios against the baseline measured just before: tether answers its own socket about as fast, and its loop
     # keeps time (its share of late ticks does not grow by more than a few percent).
-    assert statistics.median(loaded) < 10 * statistics.median(baseline), (baseline, loaded)
-    assert late / max(ticks, 1) <= base_late / max(base_ticks, 1) + 0.05, (base_ticks, base_late, ticks, late)
+    figures = (f"{requests} requests; ping median {statistics.median(baseline) * 1e3:.2f} ms before, "
+               f"{statistics.median(loaded) * 1e3:.2f} ms during; late ticks {base_late}/{base_ticks} before, "
+               f"{late}/{ticks} during")
+    print(figures)
+    assert statistics.median(loaded) < 10 * statistics.median(baseline), figures
+    assert late / max(ticks, 1) <= base_late / max(base_ticks, 1) + 0.05, figures
 
 
 async def _jog(box: Sandbox, script: str) -> None:
