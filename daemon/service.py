@@ -31,7 +31,7 @@ from tether.daemon.notify import Notifier, Watchdog, watchdog_interval_ns
 from tether.daemon.plugins import planner_class
 from tether.daemon.programs import checked_program, program_dirs
 from tether.daemon.pubsub import Hub, Source, Subscription, Topics
-from tether.daemon.server import Connection, Route, Server
+from tether.daemon.server import Connection, Route, Server, SocketGroupRefused, SocketInUse
 from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, with_value
 from tether.daemon.simulator_process import SimulatorProcess
 from tether.daemon.simulators import FaultsResult, InjectParams, InjectResult
@@ -147,8 +147,13 @@ class Service:
             if self.settings.klippy.enabled:
                 from tether.daemon.klippy.endpoint import KlippyEndpoint
 
-                self.klippy = KlippyEndpoint(self)
-                await self.klippy.start()
+                endpoint = KlippyEndpoint(self)
+                try:
+                    await endpoint.start()
+                except (SocketInUse, SocketGroupRefused) as exc:  # the machine itself is fine: serve it without
+                    log.error("klippy: the Klippy API socket is not served: %s", exc)
+                else:
+                    self.klippy = endpoint
             loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(self._reload_logged("SIGHUP")))
             log.info("tetherd ready: %s, %d axes, %g Hz (core pid %s)", self.settings.machine.name,
                      len(self.settings.axes), self.settings.loop.rate_hz, self.core.pid)

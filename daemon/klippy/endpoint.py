@@ -101,7 +101,12 @@ class KlippyEndpoint:
         settings = self.service.settings.klippy
         group = group_id(settings.socket_group) if settings.socket_group else None
         self._lock = lock_socket_path(self.path)
-        sock: socket.socket = bind_unix_socket(self.path, 0o660, group)
+        try:
+            sock: socket.socket = bind_unix_socket(self.path, 0o660, group)
+        except BaseException:
+            os.close(self._lock)
+            self._lock = None
+            raise
         self._server = await asyncio.start_unix_server(self._serve, sock=sock, limit=1 << 20)
         self._tasks.append(asyncio.get_running_loop().create_task(self._push_status(), name="klippy-status"))
         log.info("Klippy API socket: %s (gcodes folder %s)", self.path, self.gcodes_dir())
