@@ -48,6 +48,7 @@ nav:
   - Integrations:
       - tether-web: integrations/web.md
       - Flight recorder and Foxglove: integrations/recorder.md
+      - Moonraker, Mainsail and slicers: integrations/moonraker.md
   - Service:
       - systemd: service/systemd.md
       - Who may do what: service/access.md
