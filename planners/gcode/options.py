@@ -8,7 +8,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from tether.planners.base import AxisSpec
+from tether.planners.base import AxisSpec, FloatArray
 from tether.planners.gcode.cables import CableGeometry
 from tether.planners.gcode.interpreter import InterpreterOptions, Limits
 from tether.planners.gcode.motion import MachineLimits
@@ -45,6 +45,25 @@ class BuildVolume(_Model):
         if not all(lo < hi for lo, hi in zip(self.min_mm, self.max_mm, strict=True)):
             raise ValueError("build_volume.min_mm must be below max_mm on every axis")
         return self
+
+
+class CalibrationOptions(_Model):
+    """``[planner.options.calibration]``: how ``tetherctl calibrate`` collects and fits."""
+
+    tension_n: float = Field(10.0, gt=0.0, description="tension each winch holds its cable at (torque mode) "
+                                                        "while a pose is read")
+    poses: int = Field(20, ge=5, le=1000, description="poses of the collect pattern")
+    pattern_share: float = Field(0.95, gt=0.0, le=1.0, description="share of the build volume the pattern spans, "
+                                                                  "about its centre")
+    settle_s: float = Field(1.0, gt=0.0, le=60.0, description="how long a pose is held still before it is read")
+    gauge_plane: list[str] | None = Field(None, min_length=3, description="anchors that fix the floor plane and "
+                                          "origin (default: the lowest anchors)")
+    gauge_x: str | None = Field(None, description="the gauge anchor whose azimuth fixes the x axis (default: the "
+                                                   "first gauge anchor)")
+    outlier_mm: float = Field(0.5, gt=0.0, description="a reading further than this from the fit is flagged")
+    max_anchor_shift_mm: float = Field(200.0, gt=0.0, description="an anchor fitted further than this from its "
+                                                                  "setting flags its cable")
+    fit_scale: bool = Field(False, description="fit each drum's mm per turn too (relative to their mean)")
 
 
 class GcodeOptions(_Model):
@@ -87,6 +106,14 @@ class GcodeOptions(_Model):
                                       "reversing, and primed again before extruding")
     resume_clearance_mm: float = Field(10.0, ge=0.0, description="height above the highest point printed at which "
                                        "a resume from the journal travels over the part")
+    stiffness_n_per_mm_m: float | dict[str, float] | None = Field(
+        None, description="stiffness of 1 m of each cable (N/mm; a cable L m long is that / L), one number for all "
+                          "or per cable; needed by flex_compensation, and by calibration to take off the stretch")
+    flex_compensation: bool = Field(False, description="pay each cable out shorter by the stretch of its static "
+                                                       "tension (needs stiffness_n_per_mm_m)")
+    flex_pretension_n: float | None = Field(None, gt=0.0, description="the tension the compensation's equilibrium "
+                                            "set stays nearest (default: twice tension_min_n)")
+    calibration: CalibrationOptions = CalibrationOptions()
     lookahead_segments: int = Field(1024, ge=16, le=1 << 20, description="planning window (bounds memory)")
     journal_interval_s: float = Field(0.2, gt=0.0, le=60.0, description="how often progress is made durable",
                                       json_schema_extra=LIVE)
@@ -100,6 +127,15 @@ class GcodeOptions(_Model):
             raise ValueError(f"extruder_axis {self.extruder_axis!r} is also a cable")
         if not self.tension_min_n < self.tension_max_n:
             raise ValueError("tension_min_n must be below tension_max_n")
+        if isinstance(self.stiffness_n_per_mm_m, dict):
+            named = set(self.stiffness_n_per_mm_m)
+            if named != set(self.anchors_mm):
+                odd = sorted(named ^ set(self.anchors_mm))
+                raise ValueError(f"stiffness_n_per_mm_m must name every cable and only cables: {', '.join(odd)}")
+        if self.stiffness is not None and not np.all(self.stiffness > 0.0):
+            raise ValueError("stiffness_n_per_mm_m must be above 0")
+        if self.flex_compensation and self.stiffness_n_per_mm_m is None:
+            raise ValueError("flex_compensation needs stiffness_n_per_mm_m")
         lo, hi = self.build_volume.min_mm, self.build_volume.max_mm
         if not all(a <= h <= b for a, h, b in zip(lo, self.home_mm, hi, strict=True)):
             raise ValueError("home_mm must lie inside the build volume")
@@ -115,6 +151,18 @@ class GcodeOptions(_Model):
         anchors = np.array([self.anchors_mm[c] for c in self.cables], dtype=float)
         offsets = np.array([self.attach_mm.get(c, (0.0, 0.0, 0.0)) for c in self.cables], dtype=float)
         return CableGeometry(anchors, offsets)
+
+    @property
+    def stiffness(self) -> FloatArray | None:
+        """(n,) N/mm of 1 m of each cable, in the cables' order; None without a stiffness."""
+        k = self.stiffness_n_per_mm_m
+        if k is None:
+            return None
+        return np.array([k[c] for c in self.cables] if isinstance(k, dict) else [k] * len(self.cables), dtype=float)
+
+    @property
+    def pretension_n(self) -> float:
+        return self.flex_pretension_n if self.flex_pretension_n is not None else 2.0 * self.tension_min_n
 
     def machine_limits(self) -> MachineLimits:
         return MachineLimits(self.max_speed_mm_s, self.max_accel_mm_s2, self.square_corner_velocity_mm_s,

@@ -40,6 +40,7 @@ from tether.planners.base import (
 )
 from tether.planners.gcode.approach import approach_points, approach_store
 from tether.planners.gcode.extruder import ExtruderMap
+from tether.planners.gcode.flex import FlexCompensation
 from tether.planners.gcode.interpreter import Limits, Loop, Modal
 from tether.planners.gcode.lexer import GcodeError
 from tether.planners.gcode.options import GcodeOptions, check_axes
@@ -184,6 +185,10 @@ class GcodePlanner(Planner):
         self._done_before_mm = 0.0  # path driven before the point this run started from (a resume)
         self._top_z_mm: float | None = None  # the highest point extruded at so far (the part's top)
         self._tension = TensionCheck(self._geometry, options.tension()) if options.tension_check != "off" else None
+        stiffness = options.stiffness
+        self._flex = FlexCompensation(TensionCheck(self._geometry, options.tension()), stiffness,
+                                      options.pretension_n) if options.flex_compensation and stiffness is not None \
+            else None
         self._point = np.array([*options.home_mm, 0.0])  # x, y, z, e of the last step, for the `print` topic
 
     @classmethod
@@ -231,8 +236,10 @@ class GcodePlanner(Planner):
 
     def _effector(self, position: FloatArray) -> FloatArray:
         """x, y, z of the effector from the axes' setpoints (forward kinematics from home, the trims taken off)."""
-        xyz: FloatArray = self._geometry.position_of(position[self._cables] - self._trims.value,
-                                                     np.array(self._opts.home_mm))
+        free = position[self._cables] - self._trims.value
+        xyz: FloatArray = self._geometry.position_of(free, np.array(self._opts.home_mm))
+        if self._flex is not None:  # the cables are paid out short by their stretch: put it back, then solve again
+            xyz = self._geometry.position_of(self._flex.stretched(xyz[None, :], free[None, :])[0], xyz)
         return xyz
 
     def _axis_e(self, position: FloatArray) -> float:
@@ -431,7 +438,10 @@ class GcodePlanner(Planner):
         """Every axis' setpoint for the nozzle at ``xyz``: cable lengths plus trims, the extruder at
         ``axis_e_mm``, the other axes at home."""
         out = self.axes.home.copy()
-        out[self._cables] = self._geometry.lengths(xyz[None, :3])[0] + self._trims.value
+        lengths = self._geometry.lengths(xyz[None, :3])
+        if self._flex is not None:
+            lengths = self._flex.commanded(xyz[None, :3], lengths)
+        out[self._cables] = lengths[0] + self._trims.value
         if self._extruder is not None:
             out[self._extruder] = axis_e_mm
         return out

@@ -53,13 +53,18 @@ class TensionCheck:
         self._wrench = np.zeros(rows)
         self._wrench[2] = limits.mass_kg * GRAVITY_MM_S2 / 1000.0  # N
 
+    @property
+    def wrench(self) -> FloatArray:
+        """What the cables must carry: gravity's force (N), and zero moment when cables attach off-centre."""
+        return self._wrench
+
     def _matrix(self, point: FloatArray) -> FloatArray:
         u = self.geometry.directions(point)
         if not self._moments:
             return u.T
         return np.vstack((u.T, np.cross(self._arm_m, u).T))
 
-    def _matrices(self, points: FloatArray) -> FloatArray:
+    def matrices(self, points: FloatArray) -> FloatArray:
         """(k, rows, n) equilibrium matrices for many points."""
         toward = self.geometry.reach[None, :, :] - points[:, None, :]
         u = toward / np.linalg.norm(toward, axis=2)[:, :, None]
@@ -114,7 +119,7 @@ class TensionCheck:
         if len(points) == 0:
             return np.empty(0, dtype=int)
         low, high = self.limits.min_n, self.limits.max_n
-        a = self._matrices(points)
+        a = self.matrices(points)
         n = a.shape[2]
         middle = np.full(n, (low + high) / 2.0)
         # Closest solution to the middle: t = m + A^T (A A^T)^-1 (b - A m), batched. Singular geometry (all

@@ -1,0 +1,337 @@
+"""Calibration of a cable machine from its own encoders: anchors, each cable's zero and (optionally) drum scale.
+
+At each of k still poses p_j (unknown) every winch holds its cable tight at a low tension T and its encoder reads
+
+    m_ij = (1 + s_i) c_i |a_i - o_i - p_j| + z_i
+
+with a_i the anchor, o_i the attach offset (known), c_i = 1 / (1 + T / (1000 k_i)) the stretch at T (1 without a
+stiffness), z_i the zero offset (reading minus true free length) and s_i the drum's scale error (fitted only with
+``fit_scale``). With n cables that is n k equations for 3n + n + 3k unknowns, less the 6 of a rigid motion, which
+lengths cannot see: 9 cables need at least 5 poses; 20 spread through the volume determine everything well.
+
+Gauge: the fit runs with six inner constraints (no net translation or rotation of the anchors away from the
+settings'), then the result is moved rigidly into the machine frame the floor defines: the centroid of the
+gauge-plane anchors (default: the lowest ones, printer9's floor ring) and the plane through them stay where the
+settings put them, and so does the azimuth of the first of them (the x axis). With ``fit_scale`` the drums' common
+scale is a seventh invisible motion (it scales the whole machine); the scales' mean is held at 0 (the drums' mm
+per turn as set), and only their differences are fitted.
+
+Outliers: a robust fit (soft L1) comes first; a reading whose residual exceeds ``outlier_mm`` is flagged by sample
+and cable and left out, a cable with most of its readings flagged, or whose anchor lands more than
+``max_anchor_shift_mm`` from its setting (a swapped wire fits perfectly, at the other cable's anchor), is flagged
+and left out, and the rest is fitted again by plain least squares. Pure math, no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from tether.planners.base import FloatArray
+from tether.planners.gcode.cables import CableGeometry
+from tether.planners.gcode.flex import stretch_factor
+
+#: How close to the lowest anchor (mm) another anchor must be to count as on the floor (the default gauge plane).
+FLOOR_TOLERANCE_MM = 1.0
+#: Smallest singular value, relative to the largest, of a fit the data determine.
+MIN_CONDITION = 1e-9
+
+
+class CalibrationError(ValueError):
+    """Calibration data or settings that cannot give a result; the message says what is wrong."""
+
+
+@dataclass(frozen=True)
+class Gauge:
+    """Which anchors fix the machine frame: ``plane`` (indices, at least three) and ``x_axis`` among them."""
+
+    plane: tuple[int, ...]
+    x_axis: int
+
+    @classmethod
+    def choose(cls, cables: tuple[str, ...], anchors: FloatArray, plane: tuple[str, ...] | None = None,
+               x_axis: str | None = None) -> Gauge:
+        if plane is None:
+            low = float(np.min(anchors[:, 2]))
+            chosen = tuple(int(i) for i in np.flatnonzero(anchors[:, 2] <= low + FLOOR_TOLERANCE_MM))
+        else:
+            missing = [c for c in plane if c not in cables]
+            if missing:
+                raise CalibrationError(f"calibration.gauge_plane names {', '.join(missing)}: not a cable")
+            chosen = tuple(cables.index(c) for c in plane)
+        if len(chosen) < 3:
+            raise CalibrationError(f"the gauge needs three anchors to fix the floor plane, found {len(chosen)} "
+                                   "at the lowest height: name them in calibration.gauge_plane")
+        span = anchors[list(chosen)] - anchors[list(chosen)].mean(axis=0)
+        if np.linalg.svd(span, compute_uv=False)[1] < 1.0:
+            raise CalibrationError("the gauge plane's anchors lie on one line: they cannot fix a plane")
+        x = chosen[0] if x_axis is None else cables.index(x_axis) if x_axis in cables else -1
+        if x not in chosen:
+            raise CalibrationError(f"calibration.gauge_x {x_axis!r} must be one of the gauge plane's cables")
+        return cls(chosen, x)
+
+    @classmethod
+    def of(cls, options: object) -> Gauge:
+        """The gauge of a G-code planner's options (``GcodeOptions``)."""
+        from tether.planners.gcode.options import GcodeOptions  # late: options imports this module's users
+
+        assert isinstance(options, GcodeOptions)
+        c = options.calibration
+        return cls.choose(options.cables, options.geometry().anchors,
+                          tuple(c.gauge_plane) if c.gauge_plane else None, c.gauge_x)
+
+    def frame(self, anchors: FloatArray, inside: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Origin and axes (columns x, y, z) that the gauge anchors define; z points to ``inside``'s side."""
+        floor = anchors[list(self.plane)]
+        origin = floor.mean(axis=0)
+        normal = np.linalg.svd(floor - origin)[2][2]
+        if float(normal @ (inside - origin)) < 0.0:
+            normal = -normal
+        along = anchors[self.x_axis] - origin
+        x = along - (along @ normal) * normal
+        x /= np.linalg.norm(x)
+        return origin, np.column_stack((x, np.cross(normal, x), normal))
+
+    def transform(self, anchors: FloatArray, reference: FloatArray,
+                  inside: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Rotation R and shift t (x' = R x + t) that give ``anchors`` the frame ``reference`` has."""
+        origin, axes = self.frame(anchors, inside)
+        ref_origin, ref_axes = self.frame(reference, inside)
+        rotation: FloatArray = ref_axes @ axes.T
+        return rotation, ref_origin - rotation @ origin
+
+    def apply(self, anchors: FloatArray, reference: FloatArray, inside: FloatArray) -> FloatArray:
+        rotation, shift = self.transform(anchors, reference, inside)
+        moved: FloatArray = anchors @ rotation.T + shift
+        return moved
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    outlier_mm: float = 0.5
+    max_anchor_shift_mm: float = 200.0
+    fit_scale: bool = False
+
+
+@dataclass(frozen=True)
+class Flag:
+    sample: str | None  # None: the whole cable
+    cable: str
+    residual_mm: float
+    reason: str
+
+
+@dataclass
+class Calibration:
+    cables: tuple[str, ...]
+    samples: tuple[str, ...]
+    anchors_mm: FloatArray  # (n, 3) in the gauge's frame
+    zero_offset_mm: FloatArray  # (n,) reading minus true free length
+    scale: FloatArray  # (n,) drum scale error s_i (0 without fit_scale)
+    poses_mm: FloatArray  # (k, 3) where the effector was at each sample
+    residuals_mm: FloatArray  # (k, n) reading minus model, every reading (flagged ones too)
+    anchor_sigma_mm: FloatArray  # (n,) one standard deviation of each anchor's position
+    flags: list[Flag] = field(default_factory=list)
+
+    def rms_mm(self, axis: int, used: FloatArray) -> FloatArray:
+        squares = np.where(used, self.residuals_mm ** 2, 0.0)
+        rms: FloatArray = np.sqrt(squares.sum(axis=axis) / np.maximum(used.sum(axis=axis), 1))
+        return rms
+
+    @property
+    def used(self) -> FloatArray:
+        """(k, n) True for the readings the final fit used."""
+        mask = np.ones(self.residuals_mm.shape, dtype=bool)
+        for f in self.flags:
+            i = self.cables.index(f.cable)
+            if f.sample is None:
+                mask[:, i] = False
+            else:
+                mask[self.samples.index(f.sample), i] = False
+        return mask
+
+    @property
+    def cable_flags(self) -> list[Flag]:
+        return [f for f in self.flags if f.sample is None]
+
+
+class _Problem:
+    """Parameters [anchors (3n), zeros (n), scales (n, with fit_scale), poses (3k)] and their residuals."""
+
+    def __init__(self, reach0: FloatArray, offsets: FloatArray, readings: FloatArray, stretch: FloatArray,
+                 fit_scale: bool) -> None:
+        self.n, self.k = reach0.shape[0], readings.shape[0]
+        self.offsets, self.readings, self.stretch, self.fit_scale = offsets, readings, stretch, fit_scale
+        self.anchors0 = reach0
+        self.arm = reach0 - reach0.mean(axis=0)
+        self.mask = np.ones(readings.shape, dtype=bool)
+
+    def unpack(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        n, k = self.n, self.k
+        anchors = x[:3 * n].reshape(n, 3)
+        zeros = x[3 * n:4 * n]
+        scales = x[4 * n:5 * n] if self.fit_scale else np.zeros(n)
+        poses = x[(5 if self.fit_scale else 4) * n:].reshape(k, 3)
+        return anchors, zeros, scales, poses
+
+    def model(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        anchors, zeros, scales, poses = self.unpack(x)
+        d = (anchors - self.offsets)[None, :, :] - poses[:, None, :]  # (k, n, 3)
+        distance: FloatArray = np.linalg.norm(d, axis=2)
+        predicted: FloatArray = (1.0 + scales) * self.stretch * distance + zeros
+        return predicted, d
+
+    def residuals(self, x: FloatArray) -> FloatArray:
+        anchors, _, scales, _ = self.unpack(x)
+        predicted, _ = self.model(x)
+        fit = np.where(self.mask, predicted - self.readings, 0.0).ravel()
+        moved = anchors - self.anchors0
+        gauge = [moved.sum(axis=0), np.cross(self.arm, moved).sum(axis=0)]
+        if self.fit_scale:
+            gauge.append(np.array([scales.sum()]))
+        return np.concatenate([fit, *gauge])
+
+    def jacobian(self, x: FloatArray) -> FloatArray:
+        n, k = self.n, self.k
+        anchors, _, scales, _ = self.unpack(x)
+        _, d = self.model(x)
+        distance = np.linalg.norm(d, axis=2)
+        unit = d / distance[:, :, None]
+        gain = ((1.0 + scales) * self.stretch)[None, :, None] * unit * self.mask[:, :, None]  # (k, n, 3)
+        extra = 7 if self.fit_scale else 6
+        columns = (5 if self.fit_scale else 4) * n + 3 * k
+        jac = np.zeros((k * n + extra, columns))
+        rows = np.arange(k * n).reshape(k, n)
+        cable = np.arange(n)
+        for axis in range(3):
+            jac[rows, 3 * cable[None, :] + axis] = gain[:, :, axis]
+            jac[rows, (5 if self.fit_scale else 4) * n + 3 * np.arange(k)[:, None] + axis] = -gain[:, :, axis]
+        jac[rows, 3 * n + cable[None, :]] = self.mask
+        if self.fit_scale:
+            jac[rows, 4 * n + cable[None, :]] = self.stretch[None, :] * distance * self.mask
+            jac[k * n + 6, 4 * n:5 * n] = 1.0
+        base = k * n
+        for axis in range(3):
+            jac[base + axis, 3 * cable + axis] = 1.0
+        # d/da of sum(arm x a): the cross product's matrix, per anchor.
+        for i in range(n):
+            ax, ay, az = self.arm[i]
+            jac[base + 3:base + 6, 3 * i:3 * i + 3] = np.array([[0.0, -az, ay], [az, 0.0, -ax], [-ay, ax, 0.0]])
+        return jac
+
+
+def pattern(low_mm: FloatArray, high_mm: FloatArray, count: int, share: float,
+            infeasible: Callable[[FloatArray], FloatArray]) -> FloatArray:
+    """(count, 3) poses for ``collect``: the four corners and the centre of the volume (its central ``share``) at
+    evenly spaced heights, bottom to top: the far corners are what separate an anchor's position from its cable's
+    zero. A pose the cables cannot hold (``infeasible`` gives the indices) is drawn toward its level's centre
+    until they can."""
+    centre, half = (low_mm + high_mm) / 2.0, (high_mm - low_mm) / 2.0 * share
+    levels = max(2, -(-count // 5))
+    spots = np.array([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (0.0, 0.0)])
+    poses = np.array([[centre[0] + half[0] * sx, centre[1] + half[1] * sy, centre[2] + half[2] * sz]
+                      for sz in np.linspace(-1.0, 1.0, levels) for sx, sy in spots])[:count]
+    for _ in range(20):
+        bad = infeasible(poses)
+        if len(bad) == 0:
+            return poses
+        poses[bad, :2] = centre[:2] + (poses[bad, :2] - centre[:2]) * 0.9
+    raise CalibrationError("no pattern the cables can hold fits in the build volume: lower "
+                           "calibration.pattern_share or check the tension limits")
+
+
+def minimum_samples(cables: int, fit_scale: bool = False) -> int:
+    """The fewest poses whose readings outnumber the unknowns (less the gauge's)."""
+    per_cable = 5 if fit_scale else 4
+    gauge = 7 if fit_scale else 6
+    unknowns_fixed = per_cable * cables - gauge
+    return max(int(np.ceil((unknowns_fixed + 1) / (cables - 3))), 1) if cables > 3 else 10 ** 9
+
+
+def check_readings(cables: tuple[str, ...], names: tuple[str, ...], readings: FloatArray, fit_scale: bool) -> None:
+    if cables and len(cables) < 4:
+        raise CalibrationError(f"{len(cables)} cables cannot be calibrated from their own lengths: at least 4 "
+                               "(each pose adds 3 unknowns, and n cables give n readings)")
+    if readings.ndim != 2 or readings.shape[1] != len(cables):
+        raise CalibrationError(f"each sample must have one reading per cable ({len(cables)}), got shape "
+                               f"{readings.shape}")
+    bad = np.argwhere(~np.isfinite(readings))
+    if len(bad):
+        j, i = (int(v) for v in bad[0])
+        raise CalibrationError(f"sample {names[j]!r}: {cables[i]} reading is not a finite number")
+    need = minimum_samples(len(cables), fit_scale)
+    if readings.shape[0] < need:
+        raise CalibrationError(f"{len(cables)} cables need at least {need} samples for a fit (got "
+                               f"{readings.shape[0]}); 20 spread through the volume are better")
+
+
+def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatArray, names: tuple[str, ...],
+          gauge: Gauge, inside_mm: FloatArray, options: FitOptions = FitOptions(),
+          stiffness_n_per_mm_m: FloatArray | None = None, tension_n: float = 0.0) -> Calibration:
+    """Fit anchors and zero offsets to (k, n) readings taken at still poses. ``geometry`` is the settings' (the
+    starting point and the gauge's reference); ``inside_mm`` a point inside the frame (the effector's home)."""
+    readings = np.asarray(readings_mm, dtype=float)
+    check_readings(cables, names, readings, options.fit_scale)
+    n = len(cables)
+    stretch = np.ones(n) if stiffness_n_per_mm_m is None else 1.0 / stretch_factor(np.full(n, tension_n),
+                                                                                     stiffness_n_per_mm_m)
+    problem = _Problem(geometry.anchors, geometry.offsets, readings, stretch, options.fit_scale)
+    # Start: the settings' anchors, no zero offset, each pose where the settings' kinematics put it.
+    poses0 = np.array([geometry.position_of(m / stretch, inside_mm) for m in readings])
+    x0 = np.concatenate([geometry.anchors.ravel(), np.zeros(n), np.zeros(n if options.fit_scale else 0),
+                         poses0.ravel()])
+    # Plain least squares converges in a few steps from the settings; the robust fit then starts close.
+    plain = least_squares(problem.residuals, x0, jac=problem.jacobian, method="trf", x_scale="jac")
+    robust = least_squares(problem.residuals, plain.x, jac=problem.jacobian, loss="soft_l1",
+                           f_scale=options.outlier_mm / 5.0, method="trf", x_scale="jac")
+    flags = _flags(problem, robust.x, cables, names, geometry.anchors, options)
+    for f in flags:
+        if f.sample is None:
+            problem.mask[:, cables.index(f.cable)] = False
+        else:
+            problem.mask[names.index(f.sample), cables.index(f.cable)] = False
+    final = least_squares(problem.residuals, robust.x, jac=problem.jacobian, method="trf", x_scale="jac")
+    jac = problem.jacobian(final.x)
+    singular = np.linalg.svd(jac, compute_uv=False)
+    if singular[-1] < MIN_CONDITION * singular[0]:
+        raise CalibrationError("the samples do not determine the machine: the poses must spread through the "
+                               "volume (not all in one plane or on one line), each far from the others")
+    anchors, zeros, scales, poses = problem.unpack(final.x)
+    predicted, _ = problem.model(final.x)
+    residuals = readings - predicted
+    used = problem.mask
+    dof = max(int(used.sum()) - (jac.shape[1] - (7 if options.fit_scale else 6)), 1)
+    sigma2 = float(np.sum(np.where(used, residuals ** 2, 0.0))) / dof
+    covariance = np.linalg.pinv(jac.T @ jac) * sigma2
+    variances = np.diag(covariance)[:3 * n].reshape(n, 3).sum(axis=1)
+    rotation, shift = gauge.transform(anchors, geometry.anchors, poses.mean(axis=0))
+    return Calibration(cables, names, anchors @ rotation.T + shift, zeros.copy(), scales.copy(),
+                       poses @ rotation.T + shift, residuals, np.sqrt(variances), flags)
+
+
+def _flags(problem: _Problem, x: FloatArray, cables: tuple[str, ...], names: tuple[str, ...],
+           nominal: FloatArray, options: FitOptions) -> list[Flag]:
+    predicted, _ = problem.model(x)
+    residuals = problem.readings - predicted
+    anchors = problem.unpack(x)[0]
+    bad = np.abs(residuals) > options.outlier_mm
+    flags: list[Flag] = []
+    k = residuals.shape[0]
+    for i, cable in enumerate(cables):
+        shift = float(np.linalg.norm(anchors[i] - nominal[i]))
+        worst = float(residuals[np.argmax(np.abs(residuals[:, i])), i])
+        if bad[:, i].sum() * 2 > k:
+            flags.append(Flag(None, cable, worst, f"{int(bad[:, i].sum())} of its {k} readings do not fit "
+                                                  "(a reversed motor, a slipping drum, or a wrong axis?)"))
+        elif shift > options.max_anchor_shift_mm:
+            flags.append(Flag(None, cable, worst, f"its anchor fits {shift:.0f} mm from its setting (beyond "
+                                                  f"{options.max_anchor_shift_mm:g}): is it wired to another "
+                                                  "winch, or its anchor set wrong?"))
+        else:
+            flags.extend(Flag(names[j], cable, float(residuals[j, i]),
+                              f"reading off by {float(residuals[j, i]):+.2f} mm (slipped line, or the effector "
+                              "moved while it was read)") for j in np.flatnonzero(bad[:, i]))
+    return flags
