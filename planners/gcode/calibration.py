@@ -225,15 +225,15 @@ class _Problem:
 
 def pattern(low_mm: FloatArray, high_mm: FloatArray, count: int, share: float,
             infeasible: Callable[[FloatArray], FloatArray]) -> FloatArray:
-    """(count, 3) poses for ``collect``: the four corners and the centre of the volume (its central ``share``) at
-    evenly spaced heights, bottom to top: the far corners are what separate an anchor's position from its cable's
+    """(count, 3) poses for ``collect``: the four corners of the volume (its central ``share``) at evenly spaced
+    heights, bottom to top: the far corners are what separate an anchor's position from its cable's
     zero. A pose the cables cannot hold (``infeasible`` gives the indices) is drawn toward its level's centre
     until they can."""
     centre, half = (low_mm + high_mm) / 2.0, (high_mm - low_mm) / 2.0 * share
-    levels = max(2, -(-count // 5))
-    spots = np.array([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (0.0, 0.0)])
+    levels = max(2, -(-count // 4))
+    corners = np.array([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)])
     poses = np.array([[centre[0] + half[0] * sx, centre[1] + half[1] * sy, centre[2] + half[2] * sz]
-                      for sz in np.linspace(-1.0, 1.0, levels) for sx, sy in spots])[:count]
+                      for sz in np.linspace(-1.0, 1.0, levels) for sx, sy in corners])[:count]
     for _ in range(20):
         bad = infeasible(poses)
         if len(bad) == 0:
@@ -295,7 +295,10 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
             problem.mask[names.index(f.sample), cables.index(f.cable)] = False
     final = least_squares(problem.residuals, robust.x, jac=problem.jacobian, method="trf", x_scale="jac")
     jac = problem.jacobian(final.x)
-    singular = np.linalg.svd(jac, compute_uv=False)
+    kept = np.ones(jac.shape[1], dtype=bool)  # a cable left out has no data: its parameters stay where they were
+    for i in np.flatnonzero(~problem.mask.any(axis=0)):
+        kept[[3 * i, 3 * i + 1, 3 * i + 2, 3 * n + i, *([4 * n + i] if options.fit_scale else [])]] = False
+    singular = np.linalg.svd(jac[:, kept], compute_uv=False)
     if singular[-1] < MIN_CONDITION * singular[0]:
         raise CalibrationError("the samples do not determine the machine: the poses must spread through the "
                                "volume (not all in one plane or on one line), each far from the others")
@@ -305,7 +308,7 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
     used = problem.mask
     dof = max(int(used.sum()) - (jac.shape[1] - (7 if options.fit_scale else 6)), 1)
     sigma2 = float(np.sum(np.where(used, residuals ** 2, 0.0))) / dof
-    covariance = np.linalg.pinv(jac.T @ jac) * sigma2
+    covariance = np.linalg.pinv(jac.T @ jac) * sigma2  # pinv: a cable left out has no variance to speak of
     variances = np.diag(covariance)[:3 * n].reshape(n, 3).sum(axis=1)
     rotation, shift = gauge.transform(anchors, geometry.anchors, poses.mean(axis=0))
     return Calibration(cables, names, anchors @ rotation.T + shift, zeros.copy(), scales.copy(),
@@ -335,3 +338,28 @@ def _flags(problem: _Problem, x: FloatArray, cables: tuple[str, ...], names: tup
                               f"reading off by {float(residuals[j, i]):+.2f} mm (slipped line, or the effector "
                               "moved while it was read)") for j in np.flatnonzero(bad[:, i]))
     return flags
+
+
+def solve_settings(options: object, readings_mm: FloatArray, names: tuple[str, ...]) -> Calibration:
+    """``solve`` with what a G-code planner's options (``GcodeOptions``) say: geometry, gauge, the stretch at the
+    collect tension, the outlier thresholds."""
+    from tether.planners.gcode.options import GcodeOptions  # late, as in Gauge.of
+
+    assert isinstance(options, GcodeOptions)
+    c = options.calibration
+    return solve(options.cables, options.geometry(), readings_mm, names, Gauge.of(options),
+                 np.array(options.home_mm), FitOptions(c.outlier_mm, c.max_anchor_shift_mm, c.fit_scale),
+                 options.stiffness, c.tension_n)
+
+
+def collect_pattern(options: object) -> FloatArray:
+    """The poses ``collect`` visits, from a G-code planner's options: within the build volume, ones the cables
+    can hold by the tension check."""
+    from tether.planners.gcode.options import GcodeOptions
+    from tether.planners.gcode.tension import TensionCheck
+
+    assert isinstance(options, GcodeOptions)
+    check = TensionCheck(options.geometry(), options.tension())
+    volume = options.build_volume
+    return pattern(np.array(volume.min_mm), np.array(volume.max_mm), options.calibration.poses,
+                   options.calibration.pattern_share, check.infeasible)
