@@ -95,9 +95,9 @@ def true_corners(s: Settings, truth: TrueMachine, original: Settings) -> list[fl
         point = planner._runner.point()[:3]  # what the program asks for at this tick
         # Setpoint -> motor turns by these settings -> what the original settings read for them -> true length.
         commanded = np.array(driver.written())[index]
-        turns = np.array([s.axes[c].turns_at_zero + s.axes[c].turns_per_mm * v  # type: ignore[union-attr]
+        turns = np.array([s.axes[c].turns_at_zero + s.axes[c].turns_per_mm * v
                           for c, v in zip(cables, commanded, strict=True)])
-        read = np.array([(t - original.axes[c].turns_at_zero) / original.axes[c].turns_per_mm  # type: ignore[union-attr]
+        read = np.array([(t - original.axes[c].turns_at_zero) / original.axes[c].turns_per_mm
                          for c, t in zip(cables, turns, strict=True)])
         for k, corner in enumerate(SQUARE_CORNERS):
             gap = float(np.linalg.norm(point - corner))
@@ -177,7 +177,7 @@ def test_bad_calibration_data_gets_a_specific_error(mutate: object, message: str
     options = options_of(nominal())
     readings = options.geometry().lengths(collect_pattern(options))
     with pytest.raises(CalibrationError, match=message):
-        solve_settings(options, mutate(readings), tuple(f"pose{j + 1}" for j in range(20)))  # type: ignore[operator]
+        solve_settings(options, mutate(readings), tuple(f"pose{j + 1}" for j in range(20)))
 
 
 def test_poses_in_one_plane_do_not_determine_the_machine() -> None:
@@ -196,7 +196,7 @@ def test_a_gauge_needs_three_floor_anchors() -> None:
     data["planner"]["options"]["anchors_mm"]["cable4"] = [-1500.0, 0.0, 10.0]
     data["planner"]["options"]["anchors_mm"]["cable5"] = [-750.0, -1299.038, 10.0]
     options = GcodeOptions.model_validate(data["planner"]["options"])
-    with pytest.raises(CalibrationError, match="found 2 at the lowest height: name them in calibration.gauge_plane"):
+    with pytest.raises(CalibrationError, match=r"found 2 at the lowest height: name them in calibration\.gauge_plane"):
         Gauge.of(options)
     named = options.model_copy(update={"calibration": options.calibration.model_copy(
         update={"gauge_plane": ["cable1", "cable2", "cable3"], "gauge_x": "cable9"})})

@@ -20,7 +20,7 @@ from tether.planners.gcode.options import GcodeOptions
 from tether.planners.gcode.tension import GRAVITY_MM_S2, TensionCheck
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
-from vase import vase  # noqa: E402
+from vase import vase
 
 STIFFNESS = 150.0
 
@@ -40,7 +40,7 @@ def equilibrium(anchors: np.ndarray, free: np.ndarray, stiffness: np.ndarray, we
        st.floats(1.0, 10.0))
 def test_compensated_lengths_hold_the_effector_where_it_was_asked(x: float, y: float, z: float, stiffness: float,
                                                                   mass_kg: float) -> None:
-    options = new_driver().machine.planner._opts  # type: ignore[attr-defined]
+    options = new_driver().machine.planner._opts
     assert isinstance(options, GcodeOptions)
     options = options.model_copy(update={"effector_mass_kg": mass_kg})
     geometry = options.geometry()
@@ -58,11 +58,11 @@ def test_compensated_lengths_hold_the_effector_where_it_was_asked(x: float, y: f
 def vase_error(flex: bool) -> float:
     driver = new_driver(flex_compensation=flex, stiffness_n_per_mm_m=STIFFNESS)
     planner = driver.machine.planner
-    truth = TrueMachine(planner._opts, TruthOptions(stiffness_n_per_mm_m=STIFFNESS))  # type: ignore[attr-defined]
+    truth = TrueMachine(planner._opts, TruthOptions(stiffness_n_per_mm_m=STIFFNESS))
     recorder = Recorder(driver)
     driver.load("\n".join(vase(20.0, 0.9)) + "\n")
     driver.machine.fire(Event.START)
-    cables = planner._cables  # type: ignore[attr-defined]
+    cables = planner._cables
     worst, guess = 0.0, None
     for i in range(8000):
         driver.tick()
@@ -88,7 +88,7 @@ def test_flex_compensation_keeps_the_true_vase_path_within_0_2_mm() -> None:
     ({"stiffness_n_per_mm_m": -1.0}, "stiffness_n_per_mm_m must be above 0"),
 ])
 def test_bad_flex_settings_get_a_specific_error(update: dict[str, object], message: str) -> None:
-    options = new_driver().machine.planner._opts  # type: ignore[attr-defined]
+    options = new_driver().machine.planner._opts
     data = options.model_dump(mode="python") | update
     with pytest.raises(ValueError, match=message):
         GcodeOptions.model_validate(data)

@@ -10,8 +10,9 @@ until its floor anchors' centroid, plane and first anchor's azimuth are where th
 Physics: the effector keeps its orientation (as the kinematics assume) and hangs in static equilibrium. A cable of
 free length l0 and 1 m stiffness k pulls with T = 1000 k / l0 · max(L - l0, 0) toward its anchor, L being the
 distance from its attach point; ``pose`` finds where these forces cancel gravity: the minimum of the potential
-energy, which is convex in the position (damped Newton from the rigid fit). Rigid cables (no stiffness given) have no equilibrium of their own when
-their lengths disagree: the pose is then the least-squares fit of the lengths, as forward kinematics does.
+energy, which is convex in the position (damped Newton from the rigid fit). Rigid cables (no stiffness given)
+have no equilibrium of their own when their lengths disagree: the pose is then the least-squares fit of the
+lengths, as forward kinematics does.
 """
 
 from __future__ import annotations

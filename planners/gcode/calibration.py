@@ -196,7 +196,7 @@ class _Problem:
 
     def jacobian(self, x: FloatArray) -> FloatArray:
         n, k = self.n, self.k
-        anchors, _, scales, _ = self.unpack(x)
+        _, _, scales, _ = self.unpack(x)
         _, d = self.model(x)
         distance = np.linalg.norm(d, axis=2)
         unit = d / distance[:, :, None]
@@ -235,7 +235,7 @@ def pattern(low_mm: FloatArray, high_mm: FloatArray, count: int, share: float,
     poses = np.array([[centre[0] + half[0] * sx, centre[1] + half[1] * sy, centre[2] + half[2] * sz]
                       for sz in np.linspace(-1.0, 1.0, levels) for sx, sy in corners])[:count]
     for _ in range(20):
-        bad = infeasible(poses)
+        bad = np.asarray(infeasible(poses), dtype=np.intp)
         if len(bad) == 0:
             return poses
         poses[bad, :2] = centre[:2] + (poses[bad, :2] - centre[:2]) * 0.9

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tether.daemon.settings import LinearAxis, Settings
-from tether.planners.gcode.calibration import Calibration, CalibrationError
 from tether.planners.gcode.cables import CableGeometry
+from tether.planners.gcode.calibration import Calibration, CalibrationError
 from tether.planners.gcode.options import GcodeOptions
 
 
