@@ -11,18 +11,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tests.gcode_util import ORIGIN, SQUARE
 from tests.machine_util import Driver, printer9
 from tether.daemon.settings import LinearAxis, Settings, parse_settings
 from tether.daemon.sim.cable_truth import TrueMachine, TruthOptions
 from tether.daemon.state import Event
+from tether.planners.gcode.cables import CableGeometry
 from tether.planners.gcode.calibration import (
     Calibration,
     CalibrationError,
     FitOptions,
     Gauge,
     collect_pattern,
+    pattern,
     solve,
     solve_settings,
 )
@@ -87,7 +91,7 @@ def true_corners(s: Settings, truth: TrueMachine, original: Settings) -> list[fl
     index = [planner.axes.index(c) for c in cables]
     driver.load(SQUARE)
     driver.machine.fire(Event.START)
-    best = [(np.inf, np.zeros(3)) for _ in SQUARE_CORNERS]
+    best = [(np.inf, np.full(3, np.nan)) for _ in SQUARE_CORNERS]
     for _ in range(3000):
         driver.tick()
         if planner.job is None:  # the job ended
@@ -101,7 +105,7 @@ def true_corners(s: Settings, truth: TrueMachine, original: Settings) -> list[fl
                          for c, t in zip(cables, turns, strict=True)])
         for k, corner in enumerate(SQUARE_CORNERS):
             gap = float(np.linalg.norm(point - corner))
-            if gap < best[k][0]:
+            if gap < best[k][0] and gap < 1.0:  # the true pose is solved for near the corners only
                 best[k] = (gap, truth.pose(truth.free_lengths(read), point) - point)
     assert all(gap < 0.05 for gap, _ in best), [gap for gap, _ in best]  # corners are passed at junction speed
     return [float(np.linalg.norm(miss)) for _, miss in best]
@@ -151,6 +155,36 @@ def test_swapped_wires_flag_both_cables_and_apply_refuses() -> None:
         changes(s, cal)
 
 
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(3, 6), st.integers(3, 4), st.integers(0, 2 ** 31 - 1))
+def test_solver_finds_random_machines_exactly_without_noise(floor: int, top: int, seed: int) -> None:
+    """Random frames (floor anchors on a ring, the others high, attach points off-centre), a random truth up to
+    50 mm away, noiseless readings at the pattern's poses: the fit is the truth, in the gauge's frame."""
+    rng = np.random.default_rng(seed)
+    cables = floor + top
+    angles = np.concatenate([np.arange(floor) * 2 * np.pi / floor, np.arange(top) * 2 * np.pi / top + 0.5])
+    angles += rng.uniform(-0.2, 0.2, cables)
+    radius = rng.uniform(1200.0, 2000.0, cables)
+    z = np.where(np.arange(cables) < floor, 0.0, rng.uniform(3000.0, 4500.0, cables))
+    anchors = np.column_stack([radius * np.cos(angles), radius * np.sin(angles), z])
+    offsets = rng.uniform(-30.0, 30.0, (cables, 3))
+    names = tuple(f"c{i}" for i in range(cables))
+    geometry = CableGeometry(anchors, offsets)
+    gauge = Gauge.choose(names, anchors)
+    inside = np.array([0.0, 0.0, 1000.0])
+    moved = anchors + rng.uniform(-50.0, 50.0, anchors.shape) / np.sqrt(3.0)
+    true_anchors, _ = gauge.place(moved - offsets, offsets, np.zeros((0, 3)), anchors, inside)
+    zeros = rng.uniform(-30.0, 30.0, cables)
+    poses = pattern(geometry, np.array([-600.0, -600.0, 300.0]), np.array([600.0, 600.0, 2500.0]), 20, 0.95,
+                    lambda p: np.empty(0, dtype=int))
+    readings = CableGeometry(true_anchors, offsets).lengths(poses) + zeros
+    cal = solve(names, geometry, readings, tuple(f"p{j}" for j in range(20)), gauge, inside)
+    assert cal.flags == []
+    np.testing.assert_allclose(cal.anchors_mm, true_anchors, atol=1e-6)
+    np.testing.assert_allclose(cal.zero_offset_mm, zeros, atol=1e-6)
+    np.testing.assert_allclose(cal.poses_mm, poses, atol=1e-6)
+
+
 def test_drum_scales_are_fitted_relative_to_their_mean() -> None:
     rng = np.random.default_rng(2)
     options = options_of(nominal())
@@ -180,10 +214,11 @@ def test_bad_calibration_data_gets_a_specific_error(mutate: object, message: str
         solve_settings(options, mutate(readings), tuple(f"pose{j + 1}" for j in range(20)))
 
 
-def test_poses_in_one_plane_do_not_determine_the_machine() -> None:
+def test_poses_on_one_line_do_not_determine_the_machine() -> None:
+    """Each anchor could then turn about the line: the fit says so instead of returning one of them."""
     options = options_of(nominal())
     poses = collect_pattern(options)
-    poses[:, 2] = 1000.0
+    poses[:, :2] = 0.0
     readings = options.geometry().lengths(poses)
     with pytest.raises(CalibrationError, match="the poses must spread through the volume"):
         solve_settings(options, readings, tuple(f"pose{j + 1}" for j in range(20)))

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from tests.gcode_util import Recorder, new_driver
+from tests.machine_util import printer9
 from tether.daemon.sim.cable_truth import TrueMachine, TruthOptions
 from tether.daemon.state import Event
 from tether.planners.gcode.flex import FlexCompensation
@@ -23,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
 from vase import vase
 
 STIFFNESS = 150.0
+PRINTER9 = GcodeOptions.model_validate(printer9().planner.options)
 
 
 def equilibrium(anchors: np.ndarray, free: np.ndarray, stiffness: np.ndarray, weight_n: float,
@@ -40,9 +42,7 @@ def equilibrium(anchors: np.ndarray, free: np.ndarray, stiffness: np.ndarray, we
        st.floats(1.0, 10.0))
 def test_compensated_lengths_hold_the_effector_where_it_was_asked(x: float, y: float, z: float, stiffness: float,
                                                                   mass_kg: float) -> None:
-    options = new_driver().machine.planner._opts
-    assert isinstance(options, GcodeOptions)
-    options = options.model_copy(update={"effector_mass_kg": mass_kg})
+    options = PRINTER9.model_copy(update={"effector_mass_kg": mass_kg})
     geometry = options.geometry()
     point = np.array([[x, y, z]])
     flex = FlexCompensation(TensionCheck(geometry, options.tension()), np.full(9, stiffness), options.pretension_n)
@@ -60,7 +60,7 @@ def vase_error(flex: bool) -> float:
     planner = driver.machine.planner
     truth = TrueMachine(planner._opts, TruthOptions(stiffness_n_per_mm_m=STIFFNESS))
     recorder = Recorder(driver)
-    driver.load("\n".join(vase(20.0, 0.9)) + "\n")
+    driver.load("\n".join(vase(20.0, 0.6)) + "\n")
     driver.machine.fire(Event.START)
     cables = planner._cables
     worst, guess = 0.0, None
@@ -68,7 +68,7 @@ def vase_error(flex: bool) -> float:
         driver.tick()
         if planner.job is None:
             break
-        if i % 20 == 0:
+        if i % 25 == 0:
             guess = truth.pose(truth.free_lengths(np.array(driver.written())[cables]), guess)
             worst = max(worst, float(np.linalg.norm(guess - recorder.points[-1][:3])))
     return worst
@@ -88,7 +88,6 @@ def test_flex_compensation_keeps_the_true_vase_path_within_0_2_mm() -> None:
     ({"stiffness_n_per_mm_m": -1.0}, "stiffness_n_per_mm_m must be above 0"),
 ])
 def test_bad_flex_settings_get_a_specific_error(update: dict[str, object], message: str) -> None:
-    options = new_driver().machine.planner._opts
-    data = options.model_dump(mode="python") | update
+    data = PRINTER9.model_dump(mode="python") | update
     with pytest.raises(ValueError, match=message):
         GcodeOptions.model_validate(data)

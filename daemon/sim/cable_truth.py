@@ -62,8 +62,9 @@ class TrueMachine:
         moved = geometry.anchors + np.array([truth.anchor_error_mm.get(c, (0.0, 0.0, 0.0)) for c in cables])
         gauge = Gauge.of(nominal)
         self.cables = cables
-        self.geometry = CableGeometry(gauge.apply(moved, geometry.anchors, np.array(nominal.home_mm)),
-                                      geometry.offsets)
+        placed, _ = gauge.place(moved - geometry.offsets, geometry.offsets, np.zeros((0, 3)), geometry.anchors,
+                                np.array(nominal.home_mm))
+        self.geometry = CableGeometry(placed, geometry.offsets)
         self.zero_offset_mm = np.array([truth.zero_offset_mm.get(c, 0.0) for c in cables])
         k = truth.stiffness_n_per_mm_m
         self.stiffness = None if k is None else (

@@ -24,6 +24,7 @@ and left out, and the rest is fitted again by plain least squares. Pure math, no
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -103,10 +104,22 @@ class Gauge:
         rotation: FloatArray = ref_axes @ axes.T
         return rotation, ref_origin - rotation @ origin
 
-    def apply(self, anchors: FloatArray, reference: FloatArray, inside: FloatArray) -> FloatArray:
-        rotation, shift = self.transform(anchors, reference, inside)
-        moved: FloatArray = anchors @ rotation.T + shift
-        return moved
+    def place(self, reach: FloatArray, offsets: FloatArray, points: FloatArray, reference: FloatArray,
+              inside: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Anchors and points moved into the frame ``reference`` has. What lengths cannot see is a rigid motion of
+        the anchors' reach (anchor minus attach offset) with the points, not of the anchors: the effector keeps
+        its orientation, so its offsets do not turn. The frame is the anchors', so this iterates (the offsets are
+        small beside the frame, a few rounds converge)."""
+        rotation, shift = np.eye(3), np.zeros(3)
+        for _ in range(20):
+            anchors = reach @ rotation.T + shift + offsets
+            step, move = self.transform(anchors, reference, inside)
+            rotation, shift = step @ rotation, step @ shift + move
+            if float(np.max(np.abs(step - np.eye(3)))) < 1e-15 and float(np.max(np.abs(move))) < 1e-9:
+                break
+        moved_points: FloatArray = points @ rotation.T + shift
+        placed: FloatArray = reach @ rotation.T + shift + offsets
+        return placed, moved_points
 
 
 @dataclass(frozen=True)
@@ -223,24 +236,49 @@ class _Problem:
         return jac
 
 
-def pattern(low_mm: FloatArray, high_mm: FloatArray, count: int, share: float,
+def pattern(geometry: CableGeometry, low_mm: FloatArray, high_mm: FloatArray, count: int, share: float,
             infeasible: Callable[[FloatArray], FloatArray]) -> FloatArray:
-    """(count, 3) poses for ``collect``: the four corners of the volume (its central ``share``) at evenly spaced
-    heights, bottom to top: the far corners are what separate an anchor's position from its cable's
-    zero. A pose the cables cannot hold (``infeasible`` gives the indices) is drawn toward its level's centre
-    until they can."""
+    """(count, 3) poses for ``collect``, bottom to top: chosen greedily from a 5 x 5 x 5 grid over the central
+    ``share`` of the volume (the poses the cables can hold: ``infeasible`` gives the others' indices) to make the
+    fit's information about the anchors and zeros largest (D-optimal: each pick maximizes the determinant, the
+    poses' own coordinates eliminated). Regular patterns are a trap: poses that all lie on one quadric surface
+    (the corners of a box at several heights lie on a cylinder) leave the anchors undetermined."""
     centre, half = (low_mm + high_mm) / 2.0, (high_mm - low_mm) / 2.0 * share
-    levels = max(2, -(-count // 4))
-    corners = np.array([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)])
-    poses = np.array([[centre[0] + half[0] * sx, centre[1] + half[1] * sy, centre[2] + half[2] * sz]
-                      for sz in np.linspace(-1.0, 1.0, levels) for sx, sy in corners])[:count]
-    for _ in range(20):
-        bad = np.asarray(infeasible(poses), dtype=np.intp)
-        if len(bad) == 0:
-            return poses
-        poses[bad, :2] = centre[:2] + (poses[bad, :2] - centre[:2]) * 0.9
-    raise CalibrationError("no pattern the cables can hold fits in the build volume: lower "
-                           "calibration.pattern_share or check the tension limits")
+    steps = np.linspace(-1.0, 1.0, 5)
+    grid = np.array([centre + half * np.array(s) for s in itertools.product(steps, steps, steps)])
+    grid = np.delete(grid, np.asarray(infeasible(grid), dtype=np.intp), axis=0)
+    if len(grid) < count:
+        raise CalibrationError(f"only {len(grid)} poses of the calibration grid can be held by the cables "
+                               f"({count} wanted): check the build volume and the tension limits")
+    n = geometry.anchors.shape[0]
+    reach = geometry.reach
+    information = []
+    for pose in grid:
+        toward = reach - pose
+        unit = toward / np.linalg.norm(toward, axis=1)[:, None]
+        g = np.zeros((n, 4 * n))  # d(reading)/d(anchor i, zero i): the unit vector and 1
+        for i in range(n):
+            g[i, 3 * i:3 * i + 3] = unit[i]
+            g[i, 3 * n + i] = 1.0
+        h = -unit  # d(reading)/d(pose)
+        projected = g - h @ np.linalg.solve(h.T @ h, h.T @ g)
+        information.append(g.T @ projected)
+    arm = geometry.anchors - geometry.anchors.mean(axis=0)
+    gauge = np.zeros((6, 4 * n))  # the rigid motions lengths cannot see, held still
+    for i in range(n):
+        gauge[0:3, 3 * i:3 * i + 3] = np.eye(3)
+        ax, ay, az = arm[i]
+        gauge[3:6, 3 * i:3 * i + 3] = np.array([[0.0, -az, ay], [az, 0.0, -ax], [-ay, ax, 0.0]])
+    total = gauge.T @ gauge + 1e-9 * np.eye(4 * n)
+    chosen: list[int] = []
+    for _ in range(count):
+        scores = [np.linalg.slogdet(total + m)[1] if k not in chosen else -np.inf
+                  for k, m in enumerate(information)]
+        best = int(np.argmax(scores))
+        chosen.append(best)
+        total = total + information[best]
+    poses: FloatArray = grid[sorted(chosen, key=lambda k: (grid[k, 2], grid[k, 0], grid[k, 1]))]
+    return poses
 
 
 def minimum_samples(cables: int, fit_scale: bool = False) -> int:
@@ -285,6 +323,7 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
                          poses0.ravel()])
     # Plain least squares converges in a few steps from the settings; the robust fit then starts close.
     plain = least_squares(problem.residuals, x0, jac=problem.jacobian, method="trf", x_scale="jac")
+    _check_determined(problem, problem.jacobian(plain.x))
     robust = least_squares(problem.residuals, plain.x, jac=problem.jacobian, loss="soft_l1",
                            f_scale=options.outlier_mm / 5.0, method="trf", x_scale="jac")
     flags = _flags(problem, robust.x, cables, names, geometry.anchors, options)
@@ -295,13 +334,7 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
             problem.mask[names.index(f.sample), cables.index(f.cable)] = False
     final = least_squares(problem.residuals, robust.x, jac=problem.jacobian, method="trf", x_scale="jac")
     jac = problem.jacobian(final.x)
-    kept = np.ones(jac.shape[1], dtype=bool)  # a cable left out has no data: its parameters stay where they were
-    for i in np.flatnonzero(~problem.mask.any(axis=0)):
-        kept[[3 * i, 3 * i + 1, 3 * i + 2, 3 * n + i, *([4 * n + i] if options.fit_scale else [])]] = False
-    singular = np.linalg.svd(jac[:, kept], compute_uv=False)
-    if singular[-1] < MIN_CONDITION * singular[0]:
-        raise CalibrationError("the samples do not determine the machine: the poses must spread through the "
-                               "volume (not all in one plane or on one line), each far from the others")
+    _check_determined(problem, jac)
     anchors, zeros, scales, poses = problem.unpack(final.x)
     predicted, _ = problem.model(final.x)
     residuals = readings - predicted
@@ -310,9 +343,22 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
     sigma2 = float(np.sum(np.where(used, residuals ** 2, 0.0))) / dof
     covariance = np.linalg.pinv(jac.T @ jac) * sigma2  # pinv: a cable left out has no variance to speak of
     variances = np.diag(covariance)[:3 * n].reshape(n, 3).sum(axis=1)
-    rotation, shift = gauge.transform(anchors, geometry.anchors, poses.mean(axis=0))
-    return Calibration(cables, names, anchors @ rotation.T + shift, zeros.copy(), scales.copy(),
-                       poses @ rotation.T + shift, residuals, np.sqrt(variances), flags)
+    placed, placed_poses = gauge.place(anchors - geometry.offsets, geometry.offsets, poses, geometry.anchors,
+                                       poses.mean(axis=0))
+    return Calibration(cables, names, placed, zeros.copy(), scales.copy(), placed_poses, residuals,
+                       np.sqrt(variances), flags)
+
+
+def _check_determined(problem: _Problem, jac: FloatArray) -> None:
+    n = problem.n
+    kept = np.ones(jac.shape[1], dtype=bool)  # a cable left out has no data: its parameters stay where they were
+    for i in np.flatnonzero(~problem.mask.any(axis=0)):
+        kept[[3 * i, 3 * i + 1, 3 * i + 2, 3 * n + i, *([4 * n + i] if problem.fit_scale else [])]] = False
+    singular = np.linalg.svd(jac[:, kept], compute_uv=False)
+    if singular[-1] < MIN_CONDITION * singular[0]:
+        raise CalibrationError("the samples do not determine the machine: the poses must spread through the "
+                               "volume (not all on one line, nor on one cylinder or other smooth surface), each "
+                               "far from the others")
 
 
 def _flags(problem: _Problem, x: FloatArray, cables: tuple[str, ...], names: tuple[str, ...],
@@ -361,5 +407,5 @@ def collect_pattern(options: object) -> FloatArray:
     assert isinstance(options, GcodeOptions)
     check = TensionCheck(options.geometry(), options.tension())
     volume = options.build_volume
-    return pattern(np.array(volume.min_mm), np.array(volume.max_mm), options.calibration.poses,
+    return pattern(options.geometry(), np.array(volume.min_mm), np.array(volume.max_mm), options.calibration.poses,
                    options.calibration.pattern_share, check.infeasible)
