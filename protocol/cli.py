@@ -78,6 +78,8 @@ EXTENSIONS: dict[str, dict[str, str]] = {
         "inject": "make a simulated device show a fault (tetherd --sim); `clear` ends them",
     },
     "tether.protocol.cli_physics": {"sim": "physics simulation of a legged robot (offline, no daemon)"},
+    "tether.protocol.cli_calibrate": {"calibrate": "cable printer calibration: the poses, a fit of anchors and "
+                                                   "zeros to encoder readings, and writing it into the settings"},
 }
 
 

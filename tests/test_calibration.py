@@ -9,6 +9,9 @@ kinematics say where the nozzle really was.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -16,7 +19,7 @@ from hypothesis import strategies as st
 
 from tests.gcode_util import ORIGIN, SQUARE
 from tests.machine_util import Driver, printer9
-from tether.daemon.settings import LinearAxis, Settings, parse_settings
+from tether.daemon.settings import LinearAxis, Settings, load_settings, parse_settings
 from tether.daemon.sim.cable_truth import TrueMachine, TruthOptions
 from tether.daemon.state import Event
 from tether.planners.gcode.cables import CableGeometry
@@ -74,7 +77,6 @@ def collect(options: GcodeOptions, truth: TrueMachine) -> np.ndarray:
 def calibrated(s: Settings, cal: Calibration) -> Settings:
     """The settings after ``apply``: the edit made to printer9's own file text, parsed again."""
     import tomllib
-    from pathlib import Path
 
     text = edit(Path("examples/printer9.toml").read_text(), changes(s, cal))
     data = tomllib.loads(text)
@@ -240,8 +242,6 @@ def test_a_gauge_needs_three_floor_anchors() -> None:
 
 
 def test_apply_edits_the_file_and_keeps_its_comments() -> None:
-    from pathlib import Path
-
     s = nominal()
     options = options_of(s)
     truth = TrueMachine(options, perturbed_truth(seed=7, noise_mm=0.0))
@@ -255,3 +255,33 @@ def test_apply_edits_the_file_and_keeps_its_comments() -> None:
     np.testing.assert_allclose(options_of(after).geometry().anchors, cal.anchors_mm, atol=1e-3)
     with pytest.raises(CalibrationError, match=r"no \[planner.options.anchors_mm\] table"):
         edit("[axes.cable2]\nmin_mm = 1\n", changes(s, cal))
+
+
+def test_tetherctl_calibrate_solve_then_apply_writes_the_settings(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    from tether.protocol.cli import main
+
+    config = tmp_path / "printer9.toml"
+    config.write_text(Path("examples/printer9.toml").read_text().replace(
+        "tension_max_n = 2500.0", f"tension_max_n = 2500.0\nstiffness_n_per_mm_m = {STIFFNESS}"))
+    s = nominal()
+    options = options_of(s)
+    truth = TrueMachine(options, perturbed_truth(seed=7))
+    readings = collect(options, truth)
+    samples = {"cables": list(reversed(options.cables)),  # any order: they are named
+               "samples": [{"name": f"pose{j + 1}", "readings_mm": row[::-1].tolist()}
+                           for j, row in enumerate(readings)]}
+    (tmp_path / "samples.json").write_text(json.dumps(samples))
+    result = tmp_path / "result.json"
+    assert main(["calibrate", "solve", str(tmp_path / "samples.json"), "--config", str(config),
+                 "--out", str(result)]) == 0
+    assert "cable9" in capsys.readouterr().out
+    assert main(["calibrate", "apply", str(result), "--config", str(config), "--no-reload"]) == 0
+    shown = capsys.readouterr().out
+    assert "[axes.cable1] turns_at_zero: 0 -> " in shown and f"wrote {config}" in shown
+    after = options_of(load_settings(config))
+    assert np.max(np.linalg.norm(after.geometry().anchors - truth.geometry.anchors, axis=1)) < 1.0
+    samples["samples"][3]["readings_mm"] = [1.0, 2.0]
+    (tmp_path / "samples.json").write_text(json.dumps(samples))
+    assert main(["calibrate", "solve", str(tmp_path / "samples.json"), "--config", str(config)]) == 2
+    assert "samples[3] (pose4): readings_mm must be 9 numbers" in capsys.readouterr().err

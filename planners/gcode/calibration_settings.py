@@ -33,7 +33,7 @@ def _number(value: float) -> str:
 
 
 def _vector(values: np.ndarray) -> str:
-    return "[" + ", ".join(f"{float(v):.3f}" for v in values) + "]"
+    return "[" + ", ".join(f"{round(float(v), 3) + 0.0:.3f}" for v in values) + "]"  # + 0.0: no "-0.000"
 
 
 def changes(settings: Settings, calibration: Calibration) -> list[Change]:
