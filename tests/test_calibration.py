@@ -128,6 +128,9 @@ def test_collect_solve_apply_recovers_anchors_zeros_and_the_printed_square() -> 
     assert np.max(cal.rms_mm(0, cal.used)) < 0.1  # per cable: about the encoders' noise
     before = true_corners(s, truth, s)
     after = true_corners(calibrated(s, cal), truth, s)
+    print(f"anchors within {np.max(anchor_error):.3f} mm, zeros within "
+          f"{np.max(np.abs(cal.zero_offset_mm - truth.zero_offset_mm)):.3f} mm; square corners off by "
+          f"{min(before):.1f}-{max(before):.1f} mm before, {min(after):.3f}-{max(after):.3f} mm after")
     assert min(before) > 10.0, before
     assert max(after) < 0.5, after
 
