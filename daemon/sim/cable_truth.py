@@ -18,8 +18,10 @@ lengths, as forward kinematics does.
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from tether.daemon.settings import Settings
+from tether.daemon.sim.truth_options import TruthOptions
+from tether.daemon.transports.base import TransportError
 from tether.planners.base import FloatArray
 from tether.planners.gcode.cables import CableGeometry
 from tether.planners.gcode.calibration import Gauge
@@ -27,27 +29,10 @@ from tether.planners.gcode.flex import stretch_factor
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.gcode.tension import GRAVITY_MM_S2
 
-Vec3 = tuple[float, float, float]
 #: Newton's method stops at this residual force (N), a step this small (mm), or after this many steps.
 FORCE_TOLERANCE_N = 1e-7
 STEP_TOLERANCE_MM = 1e-9
 MAX_NEWTON_STEPS = 60
-
-
-class TruthOptions(BaseModel):
-    """How the simulated machine differs from its settings."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    anchor_error_mm: dict[str, Vec3] = Field(
-        default_factory=dict, description="cable -> true anchor minus the settings' anchor, before the gauge")
-    zero_offset_mm: dict[str, float] = Field(
-        default_factory=dict, description="cable -> what its encoder reads minus the cable's true free length")
-    stiffness_n_per_mm_m: float | dict[str, float] | None = Field(
-        None, description="stiffness of 1 m of each cable (N/mm); none: rigid cables")
-    encoder_noise_mm: float = Field(0.0, ge=0.0, le=10.0, description="standard deviation of each reading")
-    effector_mass_kg: float | None = Field(None, gt=0.0, description="default: the planner's effector_mass_kg")
-    seed: int = 0
 
 
 class TrueMachine:
@@ -143,12 +128,23 @@ class TrueMachine:
         matrix: FloatArray = -np.einsum("n,nij->ij", gain * taut, outer) - sideways.sum(axis=0)
         return matrix
 
-    def tight_readings(self, p: FloatArray, tension_n: float) -> FloatArray:
+    def tight_readings(self, p: FloatArray, tension_n: float | FloatArray) -> FloatArray:
         """What the encoders read when every winch, in torque mode, holds its cable at ``tension_n`` with the
         effector at ``p`` (held there): the free length that stretches to the distance, plus zero and noise."""
         _, lengths = self._toward(p)
-        free = lengths if self.stiffness is None else lengths / stretch_factor(np.full(len(lengths), tension_n),
-                                                                               self.stiffness)
+        tension = np.broadcast_to(np.asarray(tension_n, dtype=float), lengths.shape)
+        free = lengths if self.stiffness is None else lengths / stretch_factor(tension, self.stiffness)
         noise = self._rng.normal(0.0, self.noise_mm, len(free)) if self.noise_mm > 0.0 else 0.0
         readings: FloatArray = free + self.zero_offset_mm + noise
         return readings
+
+
+def machine_for(settings: Settings | None, transport: str, truth: TruthOptions) -> TrueMachine:
+    """The true machine a simulated transport's ``truth`` options describe: the G-code planner's geometry, moved."""
+    if settings is None or settings.planner.kind != "gcode":
+        raise TransportError(f"transports.{transport}.options.truth: a true machine needs the G-code planner's "
+                             "settings (its anchors)")
+    try:
+        return TrueMachine(GcodeOptions.model_validate(settings.planner.options), truth)
+    except ValueError as exc:
+        raise TransportError(f"transports.{transport}.options.truth: {exc}") from None

@@ -3,7 +3,9 @@
 Each node runs the axis state machine the transport relies on (idle, closed loop; errors latch until Clear_Errors;
 Estop idles the axis), sends its heartbeat and encoder estimates at the configured periods, and follows
 Set_Input_Pos in position control only (as the firmware does: the frame does not switch the mode) with a
-velocity-limited first-order motor. Faults are injected on demand (``inject``).
+velocity-limited first-order motor. In torque mode (Set_Controller_Mode torque, Set_Input_Torque) a winch of a
+true cable machine (``options.truth``, ``cable_truth.py``) holds its cable tight at the tension its torque makes,
+and its encoder reads the cable's length there. Faults are injected on demand (``inject``).
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from tether.daemon.sim.cable_truth import TrueMachine
 from tether.daemon.sim.motor import FirstOrderMotors
 from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import AxisBinding, Simulator
 from tether.daemon.transports.odrive_can import OdriveCanOptions
 from tether.daemon.transports.units import TurnsMap
+from tether.planners.base import FloatArray
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +121,8 @@ class OdriveCanSimulator(Simulator):
         "clear": "end the injected faults (errors stay latched on the nodes until Clear_Errors, as on a board)",
     }
 
-    def __init__(self, name: str, options: OdriveCanOptions, axes: Sequence[AxisBinding], *, seed: int = 0) -> None:
+    def __init__(self, name: str, options: OdriveCanOptions, axes: Sequence[AxisBinding], *, seed: int = 0,
+                 truth: TrueMachine | None = None) -> None:
         self.name = name
         self.options = options
         self.channel = f"tether-sim-{name}-{next(_channels)}"
@@ -137,6 +142,22 @@ class OdriveCanSimulator(Simulator):
         self._cyclic: _Cyclic | None = None
         self._advanced_at = 0.0
         self.setpoints_received = 0
+        self.turns = turns
+        self.truth = truth
+        self.torque_nm = np.zeros(len(axes))
+        self.held: FloatArray | None = None  # where the effector is held while winches are in torque mode
+        self._cable_order = np.arange(len(axes))
+        self._drum_radius_m = np.ones(len(axes))
+        if truth is not None:
+            names = [a.name for a in axes]
+            missing = [c for c in truth.cables if c not in names]
+            if missing:
+                raise ValueError(f"{name}: a true machine needs every cable on this transport ({', '.join(missing)} "
+                                 "are not)")
+            self._cable_order = np.array([names.index(c) for c in truth.cables])
+            # A drum of r m turns a torque of r·T N m into the cable's tension T: 1 turn pays out 2πr of cable.
+            self._drum_radius_m = np.array([1.0 / (2.0 * np.pi * a.settings.turns_per_unit()) / 1000.0
+                                            for a in axes])
 
     # ----- lifecycle -------------------------------------------------------------------------------------------
 
@@ -176,6 +197,36 @@ class OdriveCanSimulator(Simulator):
             self.motors.advance(np.where(closed, self.target, self.motors.position), elapsed / steps)
         if not closed.all():
             self.motors.velocity = np.where(closed, self.motors.velocity, 0.0)
+        self._pull(closed)
+
+    def _pull(self, closed: FloatArray) -> None:
+        """Winches in torque mode: each pays out or reels in until its cable is tight at the tension its torque
+        makes, with the effector held where it was when the first of them let go of position control (the
+        operator's hand). Without a true machine the winch just holds."""
+        torque = closed & np.array([n.control_mode == cs.ControlMode.TORQUE for n in self.nodes])
+        if not torque.any() or self.truth is None:
+            self.held = None
+            return
+        order = self._cable_order
+        if self.held is None:
+            readings, _ = self.turns.from_turns(self.motors.position, np.zeros(len(self.nodes)))
+            self.held = self.truth.pose(self.truth.free_lengths(readings[order]))
+        tension = np.maximum(self.torque_nm / self._drum_radius_m, 0.0)
+        tight = np.empty(len(self.nodes))
+        tight[order] = self.truth.tight_readings(self.held, tension[order])
+        turns, _ = self.turns.to_turns(tight, np.zeros(len(self.nodes)))
+        self.motors.position = np.where(torque, turns, self.motors.position)
+        self.motors.velocity = np.where(torque, 0.0, self.motors.velocity)
+        self.target = np.where(torque, self.motors.position, self.target)
+
+    def effector_mm(self) -> FloatArray | None:
+        """Where the true machine's effector is now (None without one): held, or hanging on the cables."""
+        if self.truth is None:
+            return None
+        if self.held is not None:
+            return self.held
+        readings, _ = self.turns.from_turns(self.motors.position, np.zeros(len(self.nodes)))
+        return self.truth.pose(self.truth.free_lengths(readings[self._cable_order]))
 
     def _send_estimates(self, stamp: float) -> None:
         self._advance()
@@ -221,6 +272,9 @@ class OdriveCanSimulator(Simulator):
             node.control_mode, node.input_mode = cs.decode_controller_mode(data)
         elif cmd == cs.Cmd.SET_AXIS_STATE and len(data) >= 4:
             self._request_state(i, cs.decode_i32(data))
+        elif cmd == cs.Cmd.SET_INPUT_TORQUE and len(data) == 8:
+            self._advance()
+            self.torque_nm[i] = cs.decode_input_torque(data)
         elif cmd == cs.Cmd.SET_INPUT_POS and len(data) == 8:
             self.setpoints_received += 1
             if node.state == cs.AxisState.CLOSED_LOOP_CONTROL and node.control_mode == cs.ControlMode.POSITION:

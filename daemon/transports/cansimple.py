@@ -29,6 +29,7 @@ class Cmd(IntEnum):
     SET_CONTROLLER_MODE = 0x00B
     SET_INPUT_POS = 0x00C
     SET_INPUT_VEL = 0x00D
+    SET_INPUT_TORQUE = 0x00E
     SET_LIMITS = 0x00F
     REBOOT = 0x016
     GET_BUS_VOLTAGE_CURRENT = 0x017
@@ -111,6 +112,7 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
 _HEARTBEAT = struct.Struct("<IBBBB")
 _TWO_F32 = struct.Struct("<ff")
 _TWO_I32 = struct.Struct("<ii")
+_TORQUE = struct.Struct("<f4x")
 _I32 = struct.Struct("<i")
 _AXIS_STATE = struct.Struct("<i4x")
 #: Set_Input_Pos: f32 turns, i16 vel_ff in mturns/s, i16 torque_ff in mNm.
@@ -176,6 +178,16 @@ def encode_controller_mode(control: int, input_mode: int) -> bytes:
 def decode_controller_mode(data: bytes) -> tuple[int, int]:
     control, input_mode = _TWO_I32.unpack(data)
     return control, input_mode
+
+
+def encode_input_torque(torque_nm: float) -> bytes:
+    """Set_Input_Torque: the f32 torque in Nm and 4 unused bytes (the DBC's 8)."""
+    return _TORQUE.pack(torque_nm)
+
+
+def decode_input_torque(data: bytes) -> float:
+    torque: float = _TORQUE.unpack(data)[0]
+    return torque
 
 
 def feed_forward(value: float) -> int:

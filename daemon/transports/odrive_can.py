@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from tether.daemon.settings import Settings
+from tether.daemon.sim.truth_options import TruthOptions
 from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import (
     AxisBinding,
@@ -74,6 +75,8 @@ class OdriveCanOptions(BaseModel):
     loss_window_s: float = Field(1.0, gt=0.0, le=60.0, description="the window frame loss is counted over")
     can_log: str | None = Field(None, description="record every frame sent and received to this file in candump "
                                 "log format (python-can's CanutilsLogWriter)")
+    truth: TruthOptions | None = Field(None, description="tetherd --sim only: the simulated cable machine differs "
+                                       "from the settings so (its anchors, zeros, stiffness, encoder noise)")
 
     @model_validator(mode="after")
     def _window_holds_enough_estimates(self) -> OdriveCanOptions:
@@ -488,4 +491,8 @@ class OdriveCanTransport(Transport):
         from tether.daemon.sim.odrive_can import OdriveCanSimulator  # late: the simulator imports this module
 
         assert isinstance(options, OdriveCanOptions)
-        return OdriveCanSimulator(name, options, axes)
+        if options.truth is None:
+            return OdriveCanSimulator(name, options, axes)
+        from tether.daemon.sim.cable_truth import machine_for  # late: the planner's geometry, for --sim only
+
+        return OdriveCanSimulator(name, options, axes, truth=machine_for(settings, name, options.truth))
