@@ -29,6 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from tether.planners.base import FloatArray
@@ -181,6 +182,12 @@ class _Problem:
         self.anchors0 = reach0
         self.arm = reach0 - reach0.mean(axis=0)
         self.mask = np.ones(readings.shape, dtype=bool)
+        self.weight = np.ones(readings.shape)  # the robust pass's reweighting
+
+    @property
+    def effective(self) -> FloatArray:
+        weight: FloatArray = self.mask * self.weight
+        return weight
 
     def unpack(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         n, k = self.n, self.k
@@ -200,7 +207,7 @@ class _Problem:
     def residuals(self, x: FloatArray) -> FloatArray:
         anchors, _, scales, _ = self.unpack(x)
         predicted, _ = self.model(x)
-        fit = np.where(self.mask, predicted - self.readings, 0.0).ravel()
+        fit = ((predicted - self.readings) * self.effective).ravel()
         moved = anchors - self.anchors0
         gauge = [moved.sum(axis=0), np.cross(self.arm, moved).sum(axis=0)]
         if self.fit_scale:
@@ -213,7 +220,8 @@ class _Problem:
         _, d = self.model(x)
         distance = np.linalg.norm(d, axis=2)
         unit = d / distance[:, :, None]
-        gain = ((1.0 + scales) * self.stretch)[None, :, None] * unit * self.mask[:, :, None]  # (k, n, 3)
+        weight = self.effective
+        gain = ((1.0 + scales) * self.stretch)[None, :, None] * unit * weight[:, :, None]  # (k, n, 3)
         extra = 7 if self.fit_scale else 6
         columns = (5 if self.fit_scale else 4) * n + 3 * k
         jac = np.zeros((k * n + extra, columns))
@@ -222,9 +230,9 @@ class _Problem:
         for axis in range(3):
             jac[rows, 3 * cable[None, :] + axis] = gain[:, :, axis]
             jac[rows, (5 if self.fit_scale else 4) * n + 3 * np.arange(k)[:, None] + axis] = -gain[:, :, axis]
-        jac[rows, 3 * n + cable[None, :]] = self.mask
+        jac[rows, 3 * n + cable[None, :]] = weight
         if self.fit_scale:
-            jac[rows, 4 * n + cable[None, :]] = self.stretch[None, :] * distance * self.mask
+            jac[rows, 4 * n + cable[None, :]] = self.stretch[None, :] * distance * weight
             jac[k * n + 6, 4 * n:5 * n] = 1.0
         base = k * n
         for axis in range(3):
@@ -322,43 +330,59 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
     x0 = np.concatenate([geometry.anchors.ravel(), np.zeros(n), np.zeros(n if options.fit_scale else 0),
                          poses0.ravel()])
     # Plain least squares converges in a few steps from the settings; the robust fit then starts close.
-    plain = least_squares(problem.residuals, x0, jac=problem.jacobian, method="trf", x_scale="jac")
+    plain = least_squares(problem.residuals, x0, jac=problem.jacobian, method="lm", x_scale="jac")
     _check_determined(problem, problem.jacobian(plain.x))
-    robust = least_squares(problem.residuals, plain.x, jac=problem.jacobian, loss="soft_l1",
-                           f_scale=options.outlier_mm / 5.0, method="trf", x_scale="jac")
-    flags = _flags(problem, robust.x, cables, names, geometry.anchors, options)
+    robust = _reweighted(problem, plain.x, options.outlier_mm / 5.0)
+    flags = _flags(problem, robust, cables, names, geometry.anchors, options)
     for f in flags:
         if f.sample is None:
             problem.mask[:, cables.index(f.cable)] = False
         else:
             problem.mask[names.index(f.sample), cables.index(f.cable)] = False
-    final = least_squares(problem.residuals, robust.x, jac=problem.jacobian, method="trf", x_scale="jac")
+    final = least_squares(problem.residuals, robust, jac=problem.jacobian, method="lm", x_scale="jac")
     jac = problem.jacobian(final.x)
-    _check_determined(problem, jac)
+    kept, normal = _check_determined(problem, jac)
     anchors, zeros, scales, poses = problem.unpack(final.x)
     predicted, _ = problem.model(final.x)
     residuals = readings - predicted
     used = problem.mask
     dof = max(int(used.sum()) - (jac.shape[1] - (7 if options.fit_scale else 6)), 1)
     sigma2 = float(np.sum(np.where(used, residuals ** 2, 0.0))) / dof
-    covariance = np.linalg.pinv(jac.T @ jac) * sigma2  # pinv: a cable left out has no variance to speak of
-    variances = np.diag(covariance)[:3 * n].reshape(n, 3).sum(axis=1)
+    # The parameters' covariance, sigma² (JᵀJ)⁻¹, from the decomposition the check made (a cable left out: 0).
+    diagonal = np.zeros(jac.shape[1])
+    diagonal[kept] = np.diag(np.linalg.inv(normal)) * sigma2
+    variances = diagonal[:3 * n].reshape(n, 3).sum(axis=1)
     placed, placed_poses = gauge.place(anchors - geometry.offsets, geometry.offsets, poses, geometry.anchors,
                                        poses.mean(axis=0))
     return Calibration(cables, names, placed, zeros.copy(), scales.copy(), placed_poses, residuals,
                        np.sqrt(variances), flags)
 
 
-def _check_determined(problem: _Problem, jac: FloatArray) -> None:
+def _reweighted(problem: _Problem, x: FloatArray, scale_mm: float, rounds: int = 8) -> FloatArray:
+    """The soft-L1 fit by iteratively reweighted least squares (each round one MINPACK solve: much cheaper than
+    scipy's robust trust region, whose dense decompositions spend most of their time starting BLAS threads):
+    weights (1 + (r/f)²)^(-1/4) make the squared residuals the soft-L1 loss's local model."""
+    for _ in range(rounds):
+        predicted, _ = problem.model(x)
+        problem.weight = (1.0 + ((predicted - problem.readings) / scale_mm) ** 2) ** -0.25
+        x = least_squares(problem.residuals, x, jac=problem.jacobian, method="lm", x_scale="jac").x
+    problem.weight = np.ones(problem.readings.shape)
+    return x
+
+
+def _check_determined(problem: _Problem, jac: FloatArray) -> tuple[NDArray[np.bool_], FloatArray]:
+    """Refuse a fit the data do not determine; the kept columns and their JᵀJ, for the covariance."""
     n = problem.n
     kept = np.ones(jac.shape[1], dtype=bool)  # a cable left out has no data: its parameters stay where they were
     for i in np.flatnonzero(~problem.mask.any(axis=0)):
         kept[[3 * i, 3 * i + 1, 3 * i + 2, 3 * n + i, *([4 * n + i] if problem.fit_scale else [])]] = False
-    singular = np.linalg.svd(jac[:, kept], compute_uv=False)
-    if singular[-1] < MIN_CONDITION * singular[0]:
+    normal = jac[:, kept].T @ jac[:, kept]
+    eigen = np.linalg.eigvalsh(normal)  # the singular values of J, squared
+    if eigen[0] < MIN_CONDITION ** 2 * eigen[-1]:
         raise CalibrationError("the samples do not determine the machine: the poses must spread through the "
                                "volume (not all on one line, nor on one cylinder or other smooth surface), each "
                                "far from the others")
+    return kept, normal
 
 
 def _flags(problem: _Problem, x: FloatArray, cables: tuple[str, ...], names: tuple[str, ...],
