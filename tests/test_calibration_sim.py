@@ -94,3 +94,37 @@ def test_a_truth_without_the_gcode_planner_or_with_unknown_cables_is_refused() -
     axes = [b for _, b in bound_axes(settings.axes, "winches")]
     with pytest.raises(TransportError, match="a true machine needs the G-code planner's settings"):
         OdriveCanTransport.simulator("winches", options, axes, None)
+
+
+def test_the_transport_holds_tension_then_position_without_moving() -> None:
+    """OdriveCanTransport.hold_tension / hold_position against the simulator: in torque mode the axes' feedback is
+    the cables' tight lengths; back in position control they stay where the encoders were."""
+    sim, names = simulator()
+    settings = load_settings(CONFIG)
+    truth = TrueMachine(GcodeOptions.model_validate(settings.planner.options), TruthOptions.model_validate(TRUTH))
+    axes = [b for _, b in bound_axes(settings.axes, "winches")]
+
+    async def run() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        options = await sim.start()
+        transport = OdriveCanTransport("winches", options, axes)
+        try:
+            await transport.open()
+            before, _ = transport.feedback()
+            transport.hold_tension(np.full(len(names), TENSION_N))
+            await asyncio.sleep(0.2)
+            tight, _ = transport.feedback()
+            transport.hold_position(tight)
+            await asyncio.sleep(0.2)
+            after, _ = transport.feedback()
+            assert transport.reason is None
+            return before, tight, after
+        finally:
+            await transport.close()
+            await sim.stop()
+
+    before, tight, after = asyncio.run(run())
+    held = truth.pose(truth.free_lengths(before))
+    np.testing.assert_allclose(tight, truth.tight_readings(held, TENSION_N), atol=1e-3)
+    assert np.max(np.abs(tight - before)) > 1.0  # the true cables are not where the settings put them
+    np.testing.assert_allclose(after, tight, atol=1e-3)
+    assert all(n.control_mode == cs.ControlMode.POSITION for n in sim.nodes)

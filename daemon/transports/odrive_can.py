@@ -345,6 +345,32 @@ class OdriveCanTransport(Transport):
                 self._fail_bus(f"cannot send 0x{msg.arbitration_id:03X}: {exc}")
                 return
 
+    # ----- torque mode (calibration) ---------------------------------------------------------------------------
+
+    def hold_tension(self, tensions_n: FloatArray) -> None:
+        """Every winch holds its cable at ``tensions_n`` (N) in torque mode, as calibration's collect reads them
+        (torque = tension x the drum's radius where the cable leaves it). Set_Input_Pos frames sent meanwhile are
+        ignored by the boards; ``hold_position`` goes back."""
+        position, _ = self.turns.from_turns(self.pos_turns, self.vel_turns_s)
+        _, turns_per_mm_s = self.turns.to_turns(position, np.ones(len(self.nodes)))
+        torque_nm = np.asarray(tensions_n, dtype=float) / (2.0 * math.pi * np.abs(turns_per_mm_s)) / 1000.0
+        for node, torque in zip(self.nodes, torque_nm.tolist(), strict=True):
+            self._send(cs.can_id(node, cs.Cmd.SET_INPUT_TORQUE), cs.encode_input_torque(0.0))
+            self._send(cs.can_id(node, cs.Cmd.SET_CONTROLLER_MODE),
+                       cs.encode_controller_mode(cs.ControlMode.TORQUE, cs.InputMode.PASSTHROUGH))
+            self._send(cs.can_id(node, cs.Cmd.SET_INPUT_TORQUE), cs.encode_input_torque(torque))
+
+    def hold_position(self, position: FloatArray) -> None:
+        """Back to position control, holding ``position`` (axis units: where the encoders are, so that nothing
+        moves): the input position first, then the mode."""
+        turns, _ = self.turns.to_turns(np.asarray(position, dtype=float), np.zeros(len(self.nodes)))
+        for node, at in zip(self.nodes, turns.tolist(), strict=True):
+            payload = bytearray(8)
+            cs.pack_input_pos([(payload, 0)], [at], [0.0])
+            self._send(cs.can_id(node, cs.Cmd.SET_INPUT_POS), bytes(payload))
+            self._send(cs.can_id(node, cs.Cmd.SET_CONTROLLER_MODE),
+                       cs.encode_controller_mode(cs.ControlMode.POSITION, cs.InputMode.PASSTHROUGH))
+
     def feedback(self) -> tuple[FloatArray, FloatArray]:
         if self.state is LinkState.ACTIVE:
             # After this host stalled, frames received meanwhile may still wait on the event loop: judge the
