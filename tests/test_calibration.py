@@ -74,13 +74,14 @@ def collect(options: GcodeOptions, truth: TrueMachine) -> np.ndarray:
     return np.array(readings)
 
 
-def calibrated(s: Settings, cal: Calibration) -> Settings:
+def calibrated(s: Settings, cal: Calibration, flex: bool = False) -> Settings:
     """The settings after ``apply``: the edit made to printer9's own file text, parsed again."""
     import tomllib
 
     text = edit(Path("examples/printer9.toml").read_text(), changes(s, cal))
     data = tomllib.loads(text)
     data["planner"]["options"]["stiffness_n_per_mm_m"] = STIFFNESS
+    data["planner"]["options"]["flex_compensation"] = flex
     data["transports"]["winches"] = {"kind": "sim"}
     return parse_settings(data, "printer9 (calibrated)")
 
@@ -128,11 +129,14 @@ def test_collect_solve_apply_recovers_anchors_zeros_and_the_printed_square() -> 
     assert np.max(cal.rms_mm(0, cal.used)) < 0.1  # per cable: about the encoders' noise
     before = true_corners(s, truth, s)
     after = true_corners(calibrated(s, cal), truth, s)
+    both = true_corners(calibrated(s, cal, flex=True), truth, s)
     print(f"anchors within {np.max(anchor_error):.3f} mm, zeros within "
           f"{np.max(np.abs(cal.zero_offset_mm - truth.zero_offset_mm)):.3f} mm; square corners off by "
-          f"{min(before):.1f}-{max(before):.1f} mm before, {min(after):.3f}-{max(after):.3f} mm after")
+          f"{min(before):.1f}-{max(before):.1f} mm before, {min(after):.3f}-{max(after):.3f} mm after, "
+          f"{max(both):.3f} mm with flex compensation too")
     assert min(before) > 10.0, before
-    assert max(after) < 0.5, after
+    assert max(after) < 0.5, after  # what is left is the cables' sag under the effector
+    assert max(both) < 0.1, both
 
 
 def test_a_slipped_line_in_one_sample_is_flagged_by_name_and_left_out() -> None:
