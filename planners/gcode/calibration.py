@@ -7,7 +7,7 @@ At each of k still poses p_j (unknown) every winch holds its cable tight at a lo
 with a_i the anchor, o_i the attach offset (known), c_i = 1 / (1 + T / (1000 k_i)) the stretch at T (1 without a
 stiffness), z_i the zero offset (reading minus true free length) and s_i the drum's scale error (fitted only with
 ``fit_scale``). With n cables that is n k equations for 3n + n + 3k unknowns, less the 6 of a rigid motion, which
-lengths cannot see: 9 cables need at least 5 poses; 20 spread through the volume determine everything well.
+lengths cannot see: 9 cables need at least 6 poses; 20 spread through the volume determine everything well.
 
 Gauge: the fit runs with six inner constraints (no net translation or rotation of the anchors away from the
 settings'), then the result is moved rigidly into the machine frame the floor defines: the centroid of the
