@@ -185,10 +185,9 @@ class GcodePlanner(Planner):
         self._done_before_mm = 0.0  # path driven before the point this run started from (a resume)
         self._top_z_mm: float | None = None  # the highest point extruded at so far (the part's top)
         self._tension = TensionCheck(self._geometry, options.tension()) if options.tension_check != "off" else None
-        stiffness = options.stiffness
-        self._flex = FlexCompensation(TensionCheck(self._geometry, options.tension()), stiffness,
-                                      options.pretension_n) if options.flex_compensation and stiffness is not None \
-            else None
+        stiffness = options.stiffness  # the lengths paid out short by each cable's stretch (flex.py)
+        self._flex = (FlexCompensation(TensionCheck(self._geometry, options.tension()), stiffness, options.pretension_n)
+                      if options.flex_compensation and stiffness is not None else None)
         self._point = np.array([*options.home_mm, 0.0])  # x, y, z, e of the last step, for the `print` topic
 
     @classmethod
