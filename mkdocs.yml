@@ -33,6 +33,7 @@ nav:
   # One page per machine; a machine's calibration or a feature of one machine goes beside it here.
   - Machines:
       - Cable printer (G-code): machines/cable-printer.md
+      - Cable printer calibration: machines/calibration.md
       - Spider: machines/spider.md
       - Spider physics (MuJoCo): machines/spider-physics.md
       - Drone: machines/drone.md

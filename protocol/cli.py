@@ -79,6 +79,8 @@ EXTENSIONS: dict[str, dict[str, str]] = {
     },
     "tether.protocol.cli_physics": {"sim": "physics simulation of a legged robot (offline, no daemon)"},
     "tether.protocol.cli_record": {"record": "the flight recorder's files (offline): list, export a job, summary"},
+    "tether.protocol.cli_calibrate": {"calibrate": "cable printer calibration: the poses, a fit of anchors and "
+                                                   "zeros to encoder readings, and writing it into the settings"},
 }
 
 
