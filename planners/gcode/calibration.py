@@ -29,6 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
@@ -245,7 +246,7 @@ class _Problem:
 
 
 def pattern(geometry: CableGeometry, low_mm: FloatArray, high_mm: FloatArray, count: int, share: float,
-            infeasible: Callable[[FloatArray], FloatArray]) -> FloatArray:
+            infeasible: Callable[[FloatArray], npt.NDArray[np.intp]]) -> FloatArray:
     """(count, 3) poses for ``collect``, bottom to top: chosen greedily from a 5 x 5 x 5 grid over the central
     ``share`` of the volume (the poses the cables can hold: ``infeasible`` gives the others' indices) to make the
     fit's information about the anchors and zeros largest (D-optimal: each pick maximizes the determinant, the
@@ -254,7 +255,7 @@ def pattern(geometry: CableGeometry, low_mm: FloatArray, high_mm: FloatArray, co
     centre, half = (low_mm + high_mm) / 2.0, (high_mm - low_mm) / 2.0 * share
     steps = np.linspace(-1.0, 1.0, 5)
     grid = np.array([centre + half * np.array(s) for s in itertools.product(steps, steps, steps)])
-    grid = np.delete(grid, np.asarray(infeasible(grid), dtype=np.intp), axis=0)
+    grid = np.delete(grid, infeasible(grid), axis=0)
     if len(grid) < count:
         raise CalibrationError(f"only {len(grid)} poses of the calibration grid can be held by the cables "
                                f"({count} wanted): check the build volume and the tension limits")
