@@ -24,7 +24,7 @@ from tether.planners.base import FloatArray
 from tether.planners.drone import DroneOptions
 from tether.planners.gait.config import GaitOptions, build_chains
 from tether.planners.gait.fabrik import forward_kinematics
-from tether.planners.gait.planner import tilt_matrix
+from tether.planners.gait.geometry import tilt_matrix
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.lidar import LidarOptions
 from tether.planners.scene import directions_in_plane
