@@ -115,6 +115,10 @@ class GaitPlanner(Planner):
         self.geometry.ik = solver
 
     @property
+    def output(self) -> FloatArray:
+        return self.state.output
+
+    @property
     def feet(self) -> FloatArray:
         return self.state.feet
 
