@@ -193,6 +193,19 @@ def test_reach_moves_one_foot_while_the_others_hold() -> None:
     assert feet_at_stand(robot) < 1.0 and robot.planner.reach_state is None
 
 
+def test_a_pause_before_the_body_has_shifted_drops_the_reach_without_moving_the_foot() -> None:
+    """A reach paused while the body is still to shift over the other feet never lifts the foot. The dropped
+    reach used to take one step of its move anyway when the body was already at rest where the pause sends it."""
+    robot = Robot()
+    robot.stand()
+    robot.run(3.0)  # the body at rest over the middle, where a pause sends it back
+    before = robot.planner.feet.copy()
+    robot.call(robot.planner._reach_method, c.ReachParams(leg="leg1", x_mm=200.0, y_mm=120.0, z_mm=-20.0))
+    robot.run(DT, Motion.HOLD)
+    assert robot.planner.reach_state is None
+    np.testing.assert_array_equal(robot.planner.feet, before)
+
+
 def test_pause_settles_and_resume_walks_on() -> None:
     robot = Robot()
     robot.stand()

@@ -75,6 +75,8 @@ class Reaching:
             return
         if holding and r.stage != "return":
             self.put_back(s)
+            if s.reach is None:  # dropped before the foot lifted: it stays where it is
+                return
         if r.stage == "shift":
             if not s.sway.arrived:
                 return
