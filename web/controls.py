@@ -138,9 +138,9 @@ STILL = ("pose:sit", "pose:rest", "reach")
 
 
 def _spider(state: str, planner: dict[str, Any]) -> dict[str, str]:
-    """The gait planner's rules (planners/gait/planner.py): every command needs the live job running; walking
-    and reaching need the stand pose, walking no foot reaching; sitting and resting need the walk stopped,
-    reaching the robot standing still."""
+    """The gait planner's rules (planners/gait/: planner.py, walking.py, reaching.py, modes.py): every command
+    needs the live job running; walking and reaching need the stand pose, walking no foot reaching; sitting and
+    resting need the walk stopped, reaching the robot standing still."""
     why = _not_live(state, planner)
     if why is not None:
         return dict.fromkeys((*WALKS, *STILL, "walk:stop", "pose:stand"), why)

@@ -20,7 +20,7 @@ This module composes the parts, each with one job over the plain state in ``stat
 from __future__ import annotations
 
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from pydantic import BaseModel
@@ -52,6 +52,18 @@ from tether.planners.gait.walking import Walking
 from tether.planners.programs import read_program
 
 RESTING = BodyPose("rest", 0.0, 0.0, 0.0)  # as a job begins: walking needs a stand step first
+
+P = TypeVar("P", bound=BaseModel)
+R = TypeVar("R", bound=BaseModel)
+
+
+def control(params: type[P], result: type[R], summary: str, handler: Callable[[P], Awaitable[R]]) -> PlannerMethod:
+    """A control method whose handler takes the very model its calls are validated against (the daemon validates
+    them before the call, so this only hands the handler its own type)."""
+    async def call(given: BaseModel) -> BaseModel:
+        return await handler(params.model_validate(given))
+
+    return PlannerMethod(params, result, "control", summary, call)
 
 
 class GaitPlanner(Planner):
@@ -279,38 +291,30 @@ class GaitPlanner(Planner):
         if not self._live_now:
             raise JobError("the gait script is still running its steps; live control follows them")
 
-    async def _walk(self, params: BaseModel) -> BaseModel:
-        assert isinstance(params, c.WalkParams)
+    async def _walk(self, params: c.WalkParams) -> c.VelocityReply:
         self._require_live()
         return self.walking.command(self.state, np.array(params.velocity()), params.gait)
 
-    async def _move(self, params: BaseModel) -> BaseModel:
-        assert isinstance(params, c.MoveParams)
+    async def _move(self, params: c.MoveParams) -> c.VelocityReply:
         self._require_live()
         return self.walking.command(self.state, np.array(params.velocity()), params.gait)
 
-    async def _pose(self, params: BaseModel) -> BaseModel:
-        assert isinstance(params, c.PoseParams)
+    async def _pose(self, params: c.PoseParams) -> c.PoseReply:
         self._require_live()
         return self.modes.pose(self.state, params)
 
-    async def _reach_method(self, params: BaseModel) -> BaseModel:
-        assert isinstance(params, c.ReachParams)
+    async def _reach_method(self, params: c.ReachParams) -> c.ReachReply:
         self._require_live()
         return self.reaching.start(self.state, params)
 
     def methods(self) -> dict[str, PlannerMethod]:
-        def method(params: type[BaseModel], result: type[BaseModel], summary: str,
-                   handler: Callable[[BaseModel], Awaitable[BaseModel]]) -> PlannerMethod:
-            return PlannerMethod(params, result, "control", summary, handler)
-
         return {
-            "walk": method(c.WalkParams, c.VelocityReply, "walk in a direction (forward, backward, left, right, "
-                           "turn-left, turn-right) or stop walking", self._walk),
-            "move": method(c.MoveParams, c.VelocityReply, "walk with a body velocity (vx, vy, yaw rate)", self._move),
-            "reach": method(c.ReachParams, c.ReachReply, "move one foot to a point in the body frame; the others hold",
-                            self._reach_method),
-            "pose": method(c.PoseParams, c.PoseReply, "stand, sit or rest, with body height and tilt", self._pose),
+            "walk": control(c.WalkParams, c.VelocityReply, "walk in a direction (forward, backward, left, right, "
+                            "turn-left, turn-right) or stop walking", self._walk),
+            "move": control(c.MoveParams, c.VelocityReply, "walk with a body velocity (vx, vy, yaw rate)", self._move),
+            "reach": control(c.ReachParams, c.ReachReply, "move one foot to a point in the body frame; the others "
+                             "hold", self._reach_method),
+            "pose": control(c.PoseParams, c.PoseReply, "stand, sit or rest, with body height and tilt", self._pose),
         }
 
     # ----- status ----------------------------------------------------------------------------------------------
