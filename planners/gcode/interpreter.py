@@ -22,7 +22,7 @@ import numpy as np
 
 from tether.planners.base import FloatArray
 from tether.planners.gcode.arcs import ArcError, arc_center, arc_length, arc_points, arc_sweep
-from tether.planners.gcode.lexer import BARE, GcodeError, Params, parse_line
+from tether.planners.gcode.lexer import BARE, Command, GcodeError, Params, parse_line
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +48,15 @@ MAX_LOOP_NESTING = 10
 #: The most times an M808 loop may run its body (Marlin counts in 16 bits).
 MAX_LOOP_COUNT = 65535
 
+#: The commands ``_execute`` runs; any other is unsupported.
+HANDLED = frozenset({b"G0", b"G1", b"G2", b"G3", b"G4", b"G20", b"G21", b"G28", b"G90", b"G91", b"G92", b"M73",
+                     b"M82", b"M83", b"M112", b"M201", b"M203", b"M204", b"M220", b"M221", b"M400", b"M808"})
 #: Reads the program again from a line's byte offset and number (the start of a loop's body).
 Reread = Callable[[int, int], Iterable[tuple[int, int, bytes]]]
+
+
+#: Segments as arrays: end (n, 4), feed, line, offset, command, modal number.
+Piece = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
 
 
 @dataclass(frozen=True)
@@ -183,16 +190,30 @@ class Interpreter:
         self._line: list[int] = []
         self._offset: list[int] = []
         self._command: list[int] = []
+        self._pieces: list[Piece] = []  # runs of segments added as arrays (the fast path), before the lists
+        self._count = 0  # segments in the batch, lists and pieces
 
     def _flush(self, event: Event | None = None) -> Batch | None:
-        if not self._end and event is None:
+        if not self._count and event is None:
             return None
-        batch = Batch(self._modals, np.array(self._modal_ids, dtype=float), self._start,
-                      np.array(self._end, dtype=float).reshape(-1, 4),
-                      np.array(self._feed, dtype=float), np.array(self._line, dtype=float),
-                      np.array(self._offset, dtype=float), np.array(self._command, dtype=float), event)
+        if self._pieces:
+            self._lists_to_piece()
+            end, feed, line, offset, command, modal_id = (np.concatenate(c) for c in zip(*self._pieces, strict=True))
+            batch = Batch(self._modals, modal_id, self._start, end, feed, line, offset, command, event)
+        else:
+            batch = Batch(self._modals, np.array(self._modal_ids, dtype=float), self._start,
+                          np.array(self._end, dtype=float).reshape(-1, 4),
+                          np.array(self._feed, dtype=float), np.array(self._line, dtype=float),
+                          np.array(self._offset, dtype=float), np.array(self._command, dtype=float), event)
         self._reset()
         return batch
+
+    def _lists_to_piece(self) -> None:
+        if self._end:
+            self._pieces.append((np.array(self._end, dtype=float), np.array(self._feed, dtype=float),
+                                 np.array(self._line, dtype=float), np.array(self._offset, dtype=float),
+                                 np.array(self._command, dtype=float), np.array(self._modal_ids, dtype=float)))
+            self._end, self._feed, self._line, self._offset, self._command, self._modal_ids = [], [], [], [], [], []
 
     def _segment(self, end: list[float], feed: float, number: int, offset: int) -> None:
         self._end.append(end)
@@ -202,8 +223,27 @@ class Interpreter:
         self._command.append(self.command_count)
         self._modal_ids.append(self.modal_id)
         self.position = end
-        if len(self._end) >= self.batch_segments:
+        self._count += 1
+        if self._count >= self.batch_segments:
             self._pending.append(self._flush())
+
+    def _extend(self, end: FloatArray, feed: FloatArray, line: FloatArray, offset: FloatArray,
+                command: FloatArray) -> None:
+        """Segments as arrays, all under the modal state in force, split into batches as ``_segment`` would."""
+        self._lists_to_piece()
+        done, total = 0, len(end)
+        while done < total:
+            take = min(self.batch_segments - self._count, total - done)
+            part = slice(done, done + take)
+            self._pieces.append((end[part], feed[part], line[part], offset[part], command[part],
+                                 np.full(take, float(self.modal_id))))
+            self._count += take
+            done += take
+            if self._count >= self.batch_segments:
+                self.position = end[done - 1].tolist()
+                self._pending.append(self._flush())
+        if total:
+            self.position = end[-1].tolist()
 
     def _set_modal(self, modal: Modal) -> None:
         """A modal change (other than the feed, carried per segment) gets the next modal number."""
@@ -217,24 +257,21 @@ class Interpreter:
     def run(self, lines: Iterable[tuple[int, int, bytes]], reread: Reread | None = None) -> Iterator[Batch]:
         """Batches as the lines are read. Raises GcodeError at the first bad line when ``on_error`` is stop.
         ``reread`` reads the program again from a line (M808 loops need it)."""
+        return self._run(lines, reread, self._read_line)
+
+    def _run(self, source: Iterable[tuple[int, int, bytes]] | None, reread: Reread | None,
+             step: Callable[[int, int, bytes], None]) -> Iterator[Batch]:
+        """Batches from ``source``, read one unit (a line, or a block of lines) at a time by ``step``."""
         self._pending: list[Batch | None] = []
         self._reread = reread
-        source: Iterable[tuple[int, int, bytes]] | None = lines
         while source is not None:
             self._jump = None
             for number, offset, text in source:
-                self.last_line = number
                 try:
-                    command = parse_line(text, number)
-                    if command is not None:
-                        self._execute(command[0], command[1], number, offset, text)
-                except GcodeError as exc:
-                    if self.options.on_error == "stop":
-                        # Everything before the bad line still runs; nothing after it.
-                        self._pending.append(self._flush())
-                        yield from self._drain()
-                        raise
-                    self.stats.errors.append(exc)
+                    step(number, offset, text)
+                except GcodeError:
+                    yield from self._drain()
+                    raise
                 if self._pending:
                     yield from self._drain()
                 if self._jump is not None:
@@ -242,6 +279,20 @@ class Interpreter:
             source = None if self._jump is None or reread is None else reread(*self._jump)
         self._pending.append(self._flush())
         yield from self._drain()
+
+    def _read_line(self, number: int, offset: int, text: bytes, command: Command = None) -> None:
+        """One line (``command``, when already parsed). A GcodeError, with ``on_error`` stop, is raised once
+        everything before the line is flushed: nothing after it runs."""
+        self.last_line = number
+        try:
+            command = command or parse_line(text, number)
+            if command is not None:
+                self._execute(command[0], command[1], number, offset, text)
+        except GcodeError as exc:
+            if self.options.on_error == "stop":
+                self._pending.append(self._flush())
+                raise
+            self.stats.errors.append(exc)
 
     def _drain(self) -> Iterator[Batch]:
         pending, self._pending = self._pending, []

@@ -16,6 +16,8 @@ import re
 from collections.abc import Iterator
 from typing import BinaryIO
 
+import numpy as np
+
 CHUNK_BYTES = 1 << 20
 FIRST_CHUNK_BYTES = 1 << 12
 #: The longest line read (slicers write under 100 bytes; thumbnails in comments under 100 too).
@@ -84,26 +86,56 @@ def shown(word: bytes) -> str:
 def read_lines(stream: BinaryIO, *, offset: int = 0, number: int = 1,
                max_line_bytes: int = MAX_LINE_BYTES) -> Iterator[tuple[int, int, bytes]]:
     """(line number, byte offset, text without the line ending) of every line from byte ``offset``, which is the
-    start of line ``number``. The chunks grow from ``FIRST_CHUNK_BYTES`` to ``CHUNK_BYTES``, so that reading a
-    few lines again (a loop's body, M808) costs a few kilobytes, not a megabyte. A line longer than
-    ``max_line_bytes`` ends the reading with a GcodeError: nothing of it is kept past the cap."""
+    start of line ``number``. A line longer than ``max_line_bytes`` ends the reading with a GcodeError (see
+    ``read_blocks``)."""
+    for number, offset, block in read_blocks(stream, offset=offset, number=number, max_line_bytes=max_line_bytes):
+        for text in block.split(b"\n"):
+            yield number, offset, text
+            offset += len(text) + 1
+            number += 1
+
+
+def read_blocks(stream: BinaryIO, *, offset: int = 0, number: int = 1,
+                max_line_bytes: int = MAX_LINE_BYTES) -> Iterator[tuple[int, int, bytes]]:
+    """(number and byte offset of its first line, block) for blocks of whole lines from byte ``offset``, the start
+    of line ``number``; a block is its lines joined by newlines (no final one). The chunks read grow from
+    ``FIRST_CHUNK_BYTES`` to ``CHUNK_BYTES``, so that reading a few lines again (a loop's body, M808) costs a few
+    kilobytes, not a megabyte. A line longer than ``max_line_bytes`` ends the reading with a GcodeError once the
+    lines before it are given: nothing of it is kept past the cap."""
     stream.seek(offset)
     rest = b""
     size = min(FIRST_CHUNK_BYTES, CHUNK_BYTES)
     while chunk := stream.read(size):
         size = min(2 * size, CHUNK_BYTES)
-        lines = (rest + chunk).split(b"\n")
-        rest = lines.pop()
-        for text in lines:
-            if len(text) > max_line_bytes:
-                raise _too_long(number, text, max_line_bytes)
-            yield number, offset, text
-            offset += len(text) + 1
-            number += 1
+        data = rest + chunk
+        cut = data.rfind(b"\n")
+        if cut >= 0:
+            block, rest = data[:cut], data[cut + 1:]
+            if cut > max_line_bytes:
+                long = _first_long_line(block, max_line_bytes)
+                if long is not None:
+                    if long:
+                        yield number, offset, block[:long - 1]
+                        number += block.count(b"\n", 0, long)
+                    raise _too_long(number, block[long:long + max_line_bytes + 1], max_line_bytes)
+            yield number, offset, block
+            number += block.count(b"\n") + 1
+            offset += cut + 1
+        else:
+            rest = data
         if len(rest) > max_line_bytes:
             raise _too_long(number, rest, max_line_bytes)
     if rest:
         yield number, offset, rest
+
+
+def _first_long_line(block: bytes, max_line_bytes: int) -> int | None:
+    """The start of the first line of ``block`` longer than ``max_line_bytes``, or None."""
+    ends = np.flatnonzero(np.frombuffer(block, dtype=np.uint8) == 10)
+    starts = np.concatenate(([0], ends + 1))
+    lengths = np.concatenate((ends, [len(block)])) - starts
+    long = np.flatnonzero(lengths > max_line_bytes)
+    return int(starts[long[0]]) if len(long) else None
 
 
 def _too_long(number: int, text: bytes, max_line_bytes: int) -> GcodeError:

@@ -204,13 +204,13 @@ class Preflight:
 
 
 def preflight(program: str | Path | BinaryIO, options: GcodeOptions, ranges: dict[str, CableRange], rate_hz: float,
-              *, start: ResumePoint | None = None, tension: bool = True) -> Report:
+              *, start: ResumePoint | None = None, tension: bool = True, fast: bool = True) -> Report:
     """Plan and check the whole program (a file's path, or a stream read from its start). A syntax error (with
     ``on_error = "stop"``) ends the reading there and is reported as a violation; everything up to it is still
-    checked."""
+    checked. ``fast`` reads plain moves a block at a time (``fastpath``); without it, line by line."""
     check = Preflight(options, ranges, rate_hz, tension)
     with open(program, "rb") if isinstance(program, str | Path) else contextlib.nullcontext(program) as stream:
-        reader = ProgramReader(stream, options, start or start_point(options))
+        reader = ProgramReader(stream, options, start or start_point(options), fast=fast)
         lookahead = Lookahead(options.lookahead_segments)
         try:
             for segments, _marks in reader:

@@ -12,8 +12,9 @@ from typing import BinaryIO
 import numpy as np
 
 from tether.planners.base import FloatArray
-from tether.planners.gcode.interpreter import BATCH_SEGMENTS, Interpreter, Modal, ProgramStats
-from tether.planners.gcode.lexer import read_lines
+from tether.planners.gcode.fastpath import BlockInterpreter
+from tether.planners.gcode.interpreter import BATCH_SEGMENTS, Modal, ProgramStats
+from tether.planners.gcode.lexer import read_blocks, read_lines
 from tether.planners.gcode.motion import Profile, Segments, plan
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.gcode.path import Mark, SegmentBuilder
@@ -32,29 +33,37 @@ class ResumePoint:
 
 
 class ProgramReader:
-    """Reads one program from a start point; ``stats`` fill in as it goes."""
+    """Reads one program from a start point; ``stats`` fill in as it goes. With ``fast``, whole blocks of lines at
+    a time (``fastpath``: the same segments, faster, but a block takes milliseconds: not between two ticks)."""
 
     def __init__(self, stream: BinaryIO, options: GcodeOptions, start: ResumePoint,
-                 batch_segments: int = BATCH_SEGMENTS, keep_modals: bool = False) -> None:
+                 batch_segments: int = BATCH_SEGMENTS, keep_modals: bool = False, fast: bool = False) -> None:
         self.options = options
-        self.interpreter = Interpreter(options.interpreter(), np.array(start.position), start.modal,
-                                       start.feed_mm_s, ProgramStats(), batch_segments)
+        self.interpreter = BlockInterpreter(options.interpreter(), np.array(start.position), start.modal,
+                                            start.feed_mm_s, ProgramStats(), batch_segments)
         self.builder = SegmentBuilder(options.machine_limits(), keep_modals)
         self._stream = stream
-        self._lines = read_lines(stream, offset=start.offset, number=start.line,
-                                 max_line_bytes=options.max_line_bytes)
+        self._start = start
+        self._fast = fast
 
     @property
     def stats(self) -> ProgramStats:
         return self.interpreter.stats
 
     def __iter__(self) -> Iterator[tuple[Segments, list[Mark]]]:
-        for batch in self.interpreter.run(self._lines, self._reread):
+        read = read_blocks if self._fast else read_lines
+        reread = self._reread_blocks if self._fast else self._reread
+        run = self.interpreter.run_blocks if self._fast else self.interpreter.run
+        lines = read(self._stream, offset=self._start.offset, number=self._start.line,
+                     max_line_bytes=self.options.max_line_bytes)
+        for batch in run(lines, reread):
             yield self.builder.build(batch)
-
 
     def _reread(self, offset: int, number: int) -> Iterator[tuple[int, int, bytes]]:
         return read_lines(self._stream, offset=offset, number=number, max_line_bytes=self.options.max_line_bytes)
+
+    def _reread_blocks(self, offset: int, number: int) -> Iterator[tuple[int, int, bytes]]:
+        return read_blocks(self._stream, offset=offset, number=number, max_line_bytes=self.options.max_line_bytes)
 
 
 def start_point(options: GcodeOptions, position: FloatArray | None = None) -> ResumePoint:

@@ -1,0 +1,129 @@
+"""The lexer's fast path for a whole block of lines at once: numpy over the block's bytes.
+
+Nearly every line a slicer writes is a plain move (``G1 X65.079 Y84.259 E.0046``) or a comment. This finds those
+lines in a block and reads their numbers for all of them at once; every other line is marked for the exact
+per-line path (``lexer.parse_line``), and so is any plain-looking line this cannot read exactly as that path
+would. A number is read as float() reads it: a mantissa of at most 15 digits is exact in a double, and so is its
+power of ten, so their quotient is float()'s correctly rounded value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from tether.planners.base import FloatArray
+
+#: Line kinds.
+BLANK, MOVE, OTHER = 0, 1, 2
+#: The words a plain move may have, in the column order of ``FastLines.values``.
+WORDS = b"XYZEF"
+#: Digits a number may have here (15 are always exact in a double); a longer one takes the exact path.
+MAX_DIGITS = 15
+
+#: The widest number read here (sign, digits and dot); a wider one takes the exact path.
+WIDTH = 10
+#: The place of each column of a right-aligned number: 10 ** (WIDTH - 1 - column).
+_PLACES = 10.0 ** np.arange(WIDTH - 1, -1, -1)
+_POW10 = 10.0 ** np.arange(WIDTH + 1)
+_ZERO, _DOT, _MINUS, _PLUS = b"0"[0], b"."[0], b"-"[0], b"+"[0]
+
+
+@dataclass
+class FastLines:
+    """What the fast path read of a block: per line its kind and its start and end in the block, and for a MOVE
+    its words as written (NaN where a word is absent)."""
+
+    kind: npt.NDArray[np.uint8]
+    start: npt.NDArray[np.intp]
+    end: npt.NDArray[np.intp]
+    values: FloatArray  # (lines, 5): X, Y, Z, E, F
+
+
+def _numbers(a: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
+    """Bytes of a number: + - . and digits (43 to 57 but for ',' and '/')."""
+    mask: npt.NDArray[np.bool_] = ((a - np.uint8(_PLUS)) <= np.uint8(b"9"[0] - _PLUS)) & (a != 44) & (a != 47)
+    return mask
+
+
+def _spaces(a: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
+    mask: npt.NDArray[np.bool_] = (a == 32) | (a == 13) | (a == 9)
+    return mask
+
+
+def _words(a: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
+    mask: npt.NDArray[np.bool_] = ((a - np.uint8(b"X"[0])) <= np.uint8(2)) | (a == b"E"[0]) | (a == b"F"[0])
+    return mask
+
+
+def lex_block(block: bytes) -> FastLines:
+    """Kinds and words of every line of ``block`` (lines joined by newlines)."""
+    # Padded, so that a word's window (below) never runs off the end.
+    a = np.frombuffer(b"\n" * WIDTH + block + b"\n" * (WIDTH + 2), dtype=np.uint8)[WIDTH:]
+    size = len(block)
+    newlines = np.flatnonzero(a[:size] == 10)
+    start = np.concatenate(([0], newlines + 1))
+    end = np.concatenate((newlines, [size]))
+    # The code of a line ends at its first ';' (a comment).
+    code_end = end.copy()
+    semicolons = np.flatnonzero(a[:size] == ord(";"))
+    if len(semicolons):
+        owner = np.searchsorted(start, semicolons, side="right") - 1
+        first = np.concatenate(([True], owner[1:] != owner[:-1]))
+        code_end[owner[first]] = semicolons[first]
+    # Blank: no code at all (a whitespace-only code is read by the exact path, which finds it blank too).
+    kind = np.where(code_end == start, BLANK, OTHER).astype(np.uint8)
+    values = np.full((len(start), len(WORDS)), np.nan)
+    # A move starts "G0" or "G1" at its first byte, then a space, a word or the end of its code.
+    body = start + 2
+    third = a[np.minimum(body, size)]
+    move = ((code_end >= body) & (a[start] == b"G"[0]) & ((a[start + 1] == _ZERO) | (a[start + 1] == _ZERO + 1))
+            & ((body == code_end) | _spaces(third) | _words(third)))
+    moves = np.flatnonzero(move)
+    if not len(moves):
+        return FastLines(kind, start, end, values)
+    # Nothing but spaces, words and numbers in its body, and no number after a space (one not right after its
+    # letter, as in "X 10": the exact path reads those).
+    space, number, word = _spaces(a), _numbers(a), _words(a)
+    bad_byte = ~(space | number | word)
+    bad_byte[1:] |= number[1:] & space[:-1]
+    bounds = np.empty(2 * len(moves), dtype=np.intp)
+    bounds[0::2], bounds[1::2] = body[moves], code_end[moves]
+    bad = np.add.reduceat(bad_byte, bounds, dtype=np.int32)[0::2] > 0
+    move[moves[bad & (code_end[moves] > body[moves])]] = False
+    # Words: a letter and the number right after it, read from fixed-width windows.
+    letters = np.flatnonzero(word[:size])
+    line = np.searchsorted(start, letters, side="right") - 1
+    mine = move[line] & (letters >= body[line]) & (letters < code_end[line])
+    letters, line = letters[mine], line[mine]
+    windows = np.lib.stride_tricks.sliding_window_view(a, WIDTH + 1)
+    length = np.argmin(_numbers(windows[letters + 1]), axis=1)  # a full window (too wide) reads as 0: refused
+    # Right-aligned: column c of a number holds the digit of place 10 ** (WIDTH - 1 - c), but for the dot.
+    digits = windows[letters + 1 + length - WIDTH, :WIDTH] - np.uint8(_ZERO)
+    inside = np.arange(WIDTH)[None, :] >= (WIDTH - length)[:, None]
+    is_digit = (digits <= 9) & inside
+    is_dot = (digits == np.uint8((_DOT - _ZERO) % 256)) & inside
+    signs = ((digits == np.uint8((_MINUS - _ZERO) % 256)) | (digits == np.uint8((_PLUS - _ZERO) % 256))) & inside
+    first = np.minimum(WIDTH - length, WIDTH - 1)
+    rows = np.arange(len(letters))
+    signed = signs[rows, first] & (length > 0)
+    good = ((np.count_nonzero(is_digit, axis=1) >= 1) & (np.count_nonzero(is_dot, axis=1) <= 1)
+            & (np.count_nonzero(signs, axis=1) == signed))
+    column = np.where(a[letters] >= b"X"[0], a[letters] - b"X"[0], a[letters] - (b"E"[0] - 3)).astype(np.intp)
+    seen = np.bincount(line * len(WORDS) + column, minlength=len(start) * len(WORDS))
+    move &= ~np.any(seen.reshape(-1, len(WORDS)) > 1, axis=1)
+    move[line[~good]] = False
+    # The digits at their places, the dot's column counted as one: exact integers below 2**53. The digits
+    # before the dot sit one place too high: mantissa = (T - L) / 10 + L, L the digits after the dot.
+    total = (digits * is_digit) @ _PLACES
+    has_dot = is_dot.any(axis=1)
+    fraction = np.where(has_dot & good, WIDTH - 1 - np.argmax(is_dot, axis=1), 0)
+    low = np.fmod(total, _POW10[fraction])
+    mantissa = np.where(has_dot, (total - low) / 10.0 + low, total)
+    value = mantissa / _POW10[fraction]
+    values[line, column] = np.where(signed & (digits[rows, first] == np.uint8((_MINUS - _ZERO) % 256)), -value, value)
+    kind[move] = MOVE
+    values[~move] = np.nan
+    return FastLines(kind, start, end, values)
