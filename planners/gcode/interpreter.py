@@ -48,6 +48,8 @@ MAX_LOOP_NESTING = 10
 #: The most times an M808 loop may run its body (Marlin counts in 16 bits).
 MAX_LOOP_COUNT = 65535
 
+#: Modal states after an M201/M203/M204 kept, at most.
+LIMIT_STATES = 64
 #: The commands ``_execute`` runs; any other is unsupported.
 HANDLED = frozenset({b"G0", b"G1", b"G2", b"G3", b"G4", b"G20", b"G21", b"G28", b"G90", b"G91", b"G92", b"M73",
                      b"M82", b"M83", b"M112", b"M201", b"M203", b"M204", b"M220", b"M221", b"M400", b"M808"})
@@ -165,6 +167,7 @@ class Interpreter:
         self.command_count = 0
         self.last_line = 0
         self._warned: set[str] = set()
+        self._limit_states: dict[tuple[Modal, bytes, tuple[tuple[bytes, float], ...]], Modal] = {}
         self._reread: Reread | None = None
         self._jump: tuple[int, int] | None = None  # where an M808 sends the reading next
         self._reset()
@@ -490,7 +493,22 @@ class Interpreter:
 
     def _limits(self, code: bytes, params: Params, number: int, text: bytes) -> None:
         """M201 (axis accelerations), M203 (axis speeds, mm/s), M204 (P print, R retract, T travel, S = P and T):
-        values above the machine's configured maxima are clamped, with a note."""
+        values above the machine's configured maxima are clamped, with a note. Slicers alternate a few of these
+        thousands of times (M204 P800, M204 P1000): each new state from a given one is kept, once it needed no
+        note."""
+        key = (self.modal, code, tuple(params.items()))
+        known = self._limit_states.get(key)
+        if known is not None:
+            self._set_modal(known)
+            return
+        notes = len(self.stats.notes)
+        self._set_limits(code, params, number, text)
+        if len(self.stats.notes) == notes:
+            if len(self._limit_states) >= LIMIT_STATES:
+                self._limit_states.clear()
+            self._limit_states[key] = self.modal
+
+    def _set_limits(self, code: bytes, params: Params, number: int, text: bytes) -> None:
         current = self.modal.limits
         maxima = self.options.limits
         assert current is not None

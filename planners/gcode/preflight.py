@@ -94,10 +94,15 @@ class Preflight:
         self.tension = TensionCheck(self.geometry, options.tension()) if tension else None
         self.dt = 1.0 / rate_hz
         self.report = Report()
+        # The ranges squared, with a nanometre's tolerance.
+        self.low2 = np.where(self.low > 1e-9, (self.low - 1e-9) ** 2, -np.inf)
+        self.high2 = (self.high + 1e-9) ** 2
+        self._reach2 = np.einsum("ij,ij->i", self.geometry.reach, self.geometry.reach)[None, :]
         n = len(options.cables)
-        self._min = np.full(n, np.inf)
-        self._max = np.full(n, -np.inf)
-        self._peak = np.zeros(n)
+        # Squared: the square root, monotonic, is taken once at the end.
+        self._min2 = np.full(n, np.inf)
+        self._max2 = np.full(n, -np.inf)
+        self._peak2 = np.zeros(n)
         self._lo = np.full(3, np.inf)
         self._hi = np.full(3, -np.inf)
         self._t = 0.0  # path time at the start of the next chunk
@@ -129,26 +134,37 @@ class Preflight:
         return np.flatnonzero(~out)
 
     def _cable_ranges(self, seg: Segments, lines: FloatArray, inside: npt.NDArray[np.intp]) -> None:
+        """Exact per segment: the shortest length is at the segment's point nearest the anchor, the longest at
+        an end. All in squared lengths, |r - s|² - 2 f (r - s)·d + f² |d|² for reach r, start s, direction d and
+        the nearest fraction f (one matrix product per term, for all cables at once)."""
         start, delta = seg.start[:, :3], seg.delta[:, :3]
         reach = self.geometry.reach
-        # Nearest point of each segment to each anchor: the fraction along the segment, clipped to [0, 1].
         dd = np.einsum("ij,ij->i", delta, delta)
-        rel = reach[None, :, :] - start[:, None, :]
+        start2 = self._squared(start)
+        toward = delta @ reach.T - np.einsum("ij,ij->i", start, delta)[:, None]  # (r - s)·d
         with np.errstate(invalid="ignore", divide="ignore"):
-            f = np.clip(np.einsum("kcj,kj->kc", rel, delta) / dd[:, None], 0.0, 1.0)
+            f = np.clip(toward / dd[:, None], 0.0, 1.0)
         f = np.nan_to_num(f)
-        nearest = start[:, None, :] + f[:, :, None] * delta[:, None, :]
-        shortest = np.linalg.norm(reach[None, :, :] - nearest, axis=2)
-        longest = np.maximum(self.geometry.lengths(start), self.geometry.lengths(start + delta))
-        self._min = np.minimum(self._min, shortest.min(axis=0, initial=np.inf))
-        self._max = np.maximum(self._max, longest.max(axis=0, initial=-np.inf))
-        bad = (shortest < self.low - 1e-9) | (longest > self.high + 1e-9)
+        shortest2 = np.maximum(start2 - 2.0 * f * toward + f * f * dd[:, None], 0.0)
+        end2 = self._squared(start + delta)
+        longest2 = np.maximum(start2, end2)
+        self._min2 = np.minimum(self._min2, shortest2.min(axis=0, initial=np.inf))
+        self._max2 = np.maximum(self._max2, longest2.max(axis=0, initial=-np.inf))
+        bad = (shortest2 < self.low2) | (longest2 > self.high2)
+        if not bad.any():
+            return
         bad[np.setdiff1d(np.arange(len(bad)), inside)] = False  # a segment that leaves the volume is refused already
         for k, c in zip(*np.nonzero(bad), strict=True):
             name = self.options.cables[c]
-            value = shortest[k, c] if shortest[k, c] < self.low[c] else longest[k, c]
+            value = math.sqrt(shortest2[k, c] if shortest2[k, c] < self.low2[c] else longest2[k, c])
             self.report.add("cable_range", int(lines[k]), f"{name} would be {value:.6g} mm long, outside its range "
                             f"[{self.low[c]:g}, {self.high[c]:g}] mm")
+
+    def _squared(self, points: FloatArray) -> FloatArray:
+        """(k, n) squared cable lengths for (k, 3) effector positions: |p|² - 2 p·r + |r|²."""
+        squared: FloatArray = (np.einsum("ij,ij->i", points, points)[:, None] - 2.0 * points @ self.geometry.reach.T
+                               + self._reach2)
+        return squared
 
     def _sample(self, seg: Segments, profile: Profile, lines: FloatArray) -> None:
         end = self._t + float(profile.t0[-1] + profile.duration[-1]) if len(seg) else self._t
@@ -163,7 +179,10 @@ class Preflight:
         if self._next_sample < stop:
             with np.errstate(invalid="ignore", divide="ignore"):
                 unit = np.where(seg.length[:, None] > 0, seg.delta / seg.length[:, None], 0.0)[:, :3]
-        # In blocks that fit the cache: the temporaries are (block, cables) arrays.
+            reach_t = self.geometry.reach.T
+        # In blocks that fit the cache: the temporaries are (block, cables) arrays. The samples lie on the
+        # segments, whose exact shortest and longest lengths _cable_ranges has: here only the cable speeds,
+        # (p - r)·v / L, kept squared (no square root per sample).
         while self._next_sample < stop:
             here = int(np.clip(np.searchsorted(profile.t0, self._next_sample - self._t, side="right") - 1, 0,
                                len(seg) - 1))
@@ -178,11 +197,10 @@ class Preflight:
             s, v, _ = distance_at(profile, index, local - profile.t0[index])
             direction = unit[index]
             points = seg.start[index, :3] + direction * s[:, None]
-            lengths = self.geometry.lengths(points)
-            rates = self.geometry.rates(points, direction * v[:, None], lengths)
-            self._min = np.minimum(self._min, lengths.min(axis=0))
-            self._max = np.maximum(self._max, lengths.max(axis=0))
-            self._peak = np.maximum(self._peak, np.abs(rates).max(axis=0))
+            # (p - r)·u v: the speed along the path times the direction's component along each cable.
+            along = (np.einsum("ij,ij->i", points, direction)[:, None] - direction @ reach_t) * v[:, None]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self._peak2 = np.maximum(self._peak2, (along * along / self._squared(points)).max(axis=0))
             self._next_sample = float(times[-1]) + self.dt
         self._t = end
 
@@ -195,9 +213,10 @@ class Preflight:
         r.notes = [{"line": line, "message": message} for line, message in stats.notes]
         for error in stats.errors:
             r.add("gcode", error.line, f"column {error.column}: {error.message}: {error.text}")
-        if np.all(np.isfinite(self._min)):  # nothing sampled (an empty program): no statistics
-            r.cables = {name: {"min_mm": float(self._min[i]), "max_mm": float(self._max[i]),
-                               "peak_speed_mm_s": float(self._peak[i])} for i, name in enumerate(self.options.cables)}
+        if np.all(np.isfinite(self._min2)):  # nothing planned (an empty program): no statistics
+            low, high, peak = (np.sqrt(np.maximum(v, 0.0)) for v in (self._min2, self._max2, self._peak2))
+            r.cables = {name: {"min_mm": float(low[i]), "max_mm": float(high[i]), "peak_speed_mm_s": float(peak[i])}
+                        for i, name in enumerate(self.options.cables)}
         if np.all(np.isfinite(self._lo)):
             r.extent_mm = {"min": self._lo.tolist(), "max": self._hi.tolist()}
         return r
