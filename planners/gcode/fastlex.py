@@ -117,7 +117,7 @@ def lex_block(block: bytes) -> FastLines:
     move[line[~good]] = False
     # The digits at their places, the dot's column counted as one: exact integers below 2**53. The digits
     # before the dot sit one place too high: mantissa = (T - L) / 10 + L, L the digits after the dot.
-    total = (digits * is_digit) @ _PLACES
+    total = np.einsum("ij,j->i", digits * is_digit, _PLACES)  # einsum: no BLAS threads
     has_dot = is_dot.any(axis=1)
     fraction = np.where(has_dot & good, WIDTH - 1 - np.argmax(is_dot, axis=1), 0)
     low = np.fmod(total, _POW10[fraction])

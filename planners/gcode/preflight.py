@@ -141,7 +141,7 @@ class Preflight:
         reach = self.geometry.reach
         dd = np.einsum("ij,ij->i", delta, delta)
         start2 = self._squared(start)
-        toward = delta @ reach.T - np.einsum("ij,ij->i", start, delta)[:, None]  # (r - s)·d
+        toward = np.einsum("ij,cj->ic", delta, reach) - np.einsum("ij,ij->i", start, delta)[:, None]  # (r - s)·d
         with np.errstate(invalid="ignore", divide="ignore"):
             f = np.clip(toward / dd[:, None], 0.0, 1.0)
         f = np.nan_to_num(f)
@@ -162,8 +162,8 @@ class Preflight:
 
     def _squared(self, points: FloatArray) -> FloatArray:
         """(k, n) squared cable lengths for (k, 3) effector positions: |p|² - 2 p·r + |r|²."""
-        squared: FloatArray = (np.einsum("ij,ij->i", points, points)[:, None] - 2.0 * points @ self.geometry.reach.T
-                               + self._reach2)
+        squared: FloatArray = (np.einsum("ij,ij->i", points, points)[:, None]
+                               - 2.0 * np.einsum("ij,cj->ic", points, self.geometry.reach) + self._reach2)
         return squared
 
     def _sample(self, seg: Segments, profile: Profile, lines: FloatArray) -> None:
@@ -179,10 +179,13 @@ class Preflight:
         if self._next_sample < stop:
             with np.errstate(invalid="ignore", divide="ignore"):
                 unit = np.where(seg.length[:, None] > 0, seg.delta / seg.length[:, None], 0.0)[:, :3]
-            reach_t = self.geometry.reach.T
-        # In blocks that fit the cache: the temporaries are (block, cables) arrays. The samples lie on the
+            reach = self.geometry.reach
+            needed = self._may_raise_peak(seg, profile, unit)
+        # In blocks that fit the cache: the temporaries are (block, cables) arrays (einsum, not BLAS: its
+        # threads would spin against the real-time core on a loaded machine). The samples lie on the
         # segments, whose exact shortest and longest lengths _cable_ranges has: here only the cable speeds,
-        # (p - r)·v / L, kept squared (no square root per sample).
+        # (p - r)·v / L, kept squared (no square root per sample), and only on the segments where a sample may
+        # be above a peak already found (the others cannot change the result).
         while self._next_sample < stop:
             here = int(np.clip(np.searchsorted(profile.t0, self._next_sample - self._t, side="right") - 1, 0,
                                len(seg) - 1))
@@ -192,17 +195,37 @@ class Preflight:
                 continue
             times = self._next_sample + self.dt * np.arange(SAMPLE_BLOCK)
             times = times[times < stop]
+            self._next_sample = float(times[-1]) + self.dt
             local = times - self._t
             index = np.clip(np.searchsorted(profile.t0, local, side="right") - 1, 0, len(seg) - 1)
+            kept = needed[index]
+            if not kept.any():
+                continue
+            index, local = index[kept], local[kept]
             s, v, _ = distance_at(profile, index, local - profile.t0[index])
             direction = unit[index]
             points = seg.start[index, :3] + direction * s[:, None]
             # (p - r)·u v: the speed along the path times the direction's component along each cable.
-            along = (np.einsum("ij,ij->i", points, direction)[:, None] - direction @ reach_t) * v[:, None]
+            along = (np.einsum("ij,ij->i", points, direction)[:, None] - np.einsum("ij,cj->ic", direction, reach))
+            along *= v[:, None]
             with np.errstate(invalid="ignore", divide="ignore"):
                 self._peak2 = np.maximum(self._peak2, (along * along / self._squared(points)).max(axis=0))
-            self._next_sample = float(times[-1]) + self.dt
         self._t = end
+
+    def _may_raise_peak(self, seg: Segments, profile: Profile, unit: FloatArray) -> npt.NDArray[np.bool_]:
+        """The segments on which some cable's speed may exceed the peak found so far. A cable's speed is the path
+        speed times |cos| of the angle between path and cable; along a line, |cos| = |a + s| / √((a + s)² + b²)
+        (a: the anchor's foot along the line, b its distance from it) grows with |a + s|, so it is largest at an
+        end. Bounded by the segment's fastest speed times that, with a margin for rounding."""
+        start = seg.start[:, :3]
+        foot = np.einsum("ij,ij->i", start, unit)[:, None] - np.einsum("ij,cj->ic", unit, self.geometry.reach)
+        far = np.maximum(foot * foot, (foot + seg.length[:, None]) ** 2)
+        side2 = np.maximum(self._squared(start) - foot * foot, 0.0)
+        fastest = np.maximum(np.maximum(profile.v_entry, profile.v_exit), profile.v_peak)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            bound2 = (fastest * fastest)[:, None] * far / (far + side2)
+        below: npt.NDArray[np.bool_] = bound2 * (1.0 + 1e-6) <= self._peak2  # NaN (an anchor on the path): sampled
+        return ~below.all(axis=1)
 
     def finish(self, reader: ProgramReader) -> Report:
         r = self.report
