@@ -132,7 +132,7 @@ class BlockInterpreter(Interpreter):
             return None
         feeds = _carried(feed, given[:, 4], self.feed_mm_s)
         delta = ends - np.vstack((np.array(here)[None, :], ends[:-1]))
-        moving = np.any(delta != 0.0, axis=1)
+        moving = (delta[:, 0] != 0.0) | (delta[:, 1] != 0.0) | (delta[:, 2] != 0.0) | (delta[:, 3] != 0.0)
         d = delta[moving]
         lengths = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
         return ends, feeds, moving, lengths, (d[:, 3] > 0.0) & (lengths > 0.0)

@@ -22,6 +22,14 @@ class Mark:
     line: int
 
 
+def _row_min(values: FloatArray, initial: float) -> FloatArray:
+    """The least of each row of (n, 4) ``values`` and ``initial``: column by column (a reduction along rows of
+    four is several times slower in numpy)."""
+    least: FloatArray = np.minimum(np.minimum(np.minimum(values[:, 0], values[:, 1]),
+                                              np.minimum(values[:, 2], values[:, 3])), initial)
+    return least
+
+
 class SegmentBuilder:
     """Turns batches into Segments, numbering them from 0 over the whole job, and remembers the direction of the
     last segment so the junction between two batches is planned like any other. With ``keep_modals`` it keeps
@@ -59,9 +67,9 @@ class SegmentBuilder:
             axis_speed = axis_accel = np.empty((0, 4))
             kinds = np.empty((0, 3))
         with np.errstate(divide="ignore"):
-            speed_cap = np.min(axis_speed / np.abs(unit), axis=1, initial=self.limits.max_speed_mm_s)
-            accel_cap = np.min(axis_accel / np.abs(unit), axis=1, initial=self.limits.max_accel_mm_s2)
-        xyz = np.any(delta[:, :3] != 0.0, axis=1)
+            speed_cap = _row_min(axis_speed / np.abs(unit), self.limits.max_speed_mm_s)
+            accel_cap = _row_min(axis_accel / np.abs(unit), self.limits.max_accel_mm_s2)
+        xyz = (delta[:, 0] != 0.0) | (delta[:, 1] != 0.0) | (delta[:, 2] != 0.0)
         kind_accel = np.where(xyz & (delta[:, 3] > 0.0), kinds[:, 0], np.where(xyz, kinds[:, 1], kinds[:, 2]))
         accel = np.minimum(accel_cap, kind_accel)
         axis_cap2 = speed_cap * speed_cap
