@@ -28,6 +28,10 @@ WIDTH = 10
 #: The place of each column of a right-aligned number: 10 ** (WIDTH - 1 - column).
 _PLACES = 10.0 ** np.arange(WIDTH - 1, -1, -1)
 _POW10 = 10.0 ** np.arange(WIDTH + 1)
+#: A word's letter to its column in ``FastLines.values``.
+_COLUMN = np.zeros(256, dtype=np.intp)
+for _i, _letter in enumerate(WORDS):
+    _COLUMN[_letter] = _i
 _ZERO, _DOT, _MINUS, _PLUS = b"0"[0], b"."[0], b"-"[0], b"+"[0]
 
 
@@ -40,6 +44,12 @@ class FastLines:
     start: npt.NDArray[np.intp]
     end: npt.NDArray[np.intp]
     values: FloatArray  # (lines, 5): X, Y, Z, E, F
+
+
+def _row_count(mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.uint8]:
+    """True values per row (einsum over the bytes: numpy's reductions along short rows are slow)."""
+    counted: npt.NDArray[np.uint8] = np.einsum("ij->i", mask.view(np.uint8))
+    return counted
 
 
 def _numbers(a: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
@@ -109,17 +119,17 @@ def lex_block(block: bytes) -> FastLines:
     first = np.minimum(WIDTH - length, WIDTH - 1)
     rows = np.arange(len(letters))
     signed = signs[rows, first] & (length > 0)
-    good = ((np.count_nonzero(is_digit, axis=1) >= 1) & (np.count_nonzero(is_dot, axis=1) <= 1)
-            & (np.count_nonzero(signs, axis=1) == signed))
-    column = np.where(a[letters] >= b"X"[0], a[letters] - b"X"[0], a[letters] - (b"E"[0] - 3)).astype(np.intp)
+    good = ((_row_count(is_digit) >= 1) & (_row_count(is_dot) <= 1) & (_row_count(signs) == signed))
+    column = _COLUMN[a[letters]]
     seen = np.bincount(line * len(WORDS) + column, minlength=len(start) * len(WORDS))
     move &= ~np.any(seen.reshape(-1, len(WORDS)) > 1, axis=1)
     move[line[~good]] = False
     # The digits at their places, the dot's column counted as one: exact integers below 2**53. The digits
     # before the dot sit one place too high: mantissa = (T - L) / 10 + L, L the digits after the dot.
     total = np.einsum("ij,j->i", digits * is_digit, _PLACES)  # einsum: no BLAS threads
-    has_dot = is_dot.any(axis=1)
-    fraction = np.where(has_dot & good, WIDTH - 1 - np.argmax(is_dot, axis=1), 0)
+    dot_column = np.argmax(is_dot, axis=1)
+    has_dot = is_dot[rows, dot_column]
+    fraction = np.where(has_dot & good, WIDTH - 1 - dot_column, 0)
     low = np.fmod(total, _POW10[fraction])
     mantissa = np.where(has_dot, (total - low) / 10.0 + low, total)
     value = mantissa / _POW10[fraction]

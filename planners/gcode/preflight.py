@@ -141,7 +141,7 @@ class Preflight:
         reach = self.geometry.reach
         dd = np.einsum("ij,ij->i", delta, delta)
         start2 = self._squared(start)
-        toward = np.einsum("ij,cj->ic", delta, reach) - np.einsum("ij,ij->i", start, delta)[:, None]  # (r - s)·d
+        toward = delta @ reach.T - np.einsum("ij,ij->i", start, delta)[:, None]  # (r - s)·d
         with np.errstate(invalid="ignore", divide="ignore"):
             f = np.clip(toward / dd[:, None], 0.0, 1.0)
         f = np.nan_to_num(f)
@@ -163,7 +163,7 @@ class Preflight:
     def _squared(self, points: FloatArray) -> FloatArray:
         """(k, n) squared cable lengths for (k, 3) effector positions: |p|² - 2 p·r + |r|²."""
         squared: FloatArray = (np.einsum("ij,ij->i", points, points)[:, None]
-                               - 2.0 * np.einsum("ij,cj->ic", points, self.geometry.reach) + self._reach2)
+                               - 2.0 * (points @ self.geometry.reach.T) + self._reach2)
         return squared
 
     def _sample(self, seg: Segments, profile: Profile, lines: FloatArray) -> None:
@@ -181,8 +181,8 @@ class Preflight:
                 unit = np.where(seg.length[:, None] > 0, seg.delta / seg.length[:, None], 0.0)[:, :3]
             reach = self.geometry.reach
             needed = self._may_raise_peak(seg, profile, unit)
-        # In blocks that fit the cache: the temporaries are (block, cables) arrays (einsum, not BLAS: its
-        # threads would spin against the real-time core on a loaded machine). The samples lie on the
+        # In blocks that fit the cache: the temporaries are (block, cables) arrays (small enough that BLAS
+        # runs them on one thread). The samples lie on the
         # segments, whose exact shortest and longest lengths _cable_ranges has: here only the cable speeds,
         # (p - r)·v / L, kept squared (no square root per sample), and only on the segments where a sample may
         # be above a peak already found (the others cannot change the result).
@@ -206,7 +206,7 @@ class Preflight:
             direction = unit[index]
             points = seg.start[index, :3] + direction * s[:, None]
             # (p - r)·u v: the speed along the path times the direction's component along each cable.
-            along = (np.einsum("ij,ij->i", points, direction)[:, None] - np.einsum("ij,cj->ic", direction, reach))
+            along = (np.einsum("ij,ij->i", points, direction)[:, None] - direction @ reach.T)
             along *= v[:, None]
             with np.errstate(invalid="ignore", divide="ignore"):
                 self._peak2 = np.maximum(self._peak2, (along * along / self._squared(points)).max(axis=0))
@@ -218,7 +218,7 @@ class Preflight:
         (a: the anchor's foot along the line, b its distance from it) grows with |a + s|, so it is largest at an
         end. Bounded by the segment's fastest speed times that, with a margin for rounding."""
         start = seg.start[:, :3]
-        foot = np.einsum("ij,ij->i", start, unit)[:, None] - np.einsum("ij,cj->ic", unit, self.geometry.reach)
+        foot = np.einsum("ij,ij->i", start, unit)[:, None] - unit @ self.geometry.reach.T
         far = np.maximum(foot * foot, (foot + seg.length[:, None]) ** 2)
         side2 = np.maximum(self._squared(start) - foot * foot, 0.0)
         fastest = np.maximum(np.maximum(profile.v_entry, profile.v_exit), profile.v_peak)
