@@ -97,6 +97,7 @@ bench-smoke: $(STAMP)
 	$(BIN)/python -m bench.ik --smoke
 	$(BIN)/python -m bench.wire --smoke
 	$(BIN)/python -m bench.cli --smoke
+	$(BIN)/python -m bench.gcode --smoke
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 TYPECHECK := build/typecheck

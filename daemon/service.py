@@ -129,7 +129,7 @@ class Service:
         loop.add_signal_handler(signal.SIGTERM, self._stopping.set)
         loop.add_signal_handler(signal.SIGINT, self._stopping.set)
         await self._start_core()
-        await self.preflight.warm()
+        await self.preflight.warm(self.settings.planner.kind)
         tasks = [loop.create_task(self._keep_journal(), name="journal"),
                  loop.create_task(self._supervise_core(), name="core-supervisor")]
         self.interrupted_error = self.journal.own()  # None, or why another tetherd's journal is left alone

@@ -31,11 +31,15 @@ class PreflightWorker:
     def __init__(self) -> None:
         self._child: Child | None = None
         self._busy: asyncio.Future[Job] | None = None
+        self._kind: str | None = None  # the planner whose modules a new worker imports before it is asked
 
-    async def warm(self) -> None:
-        """Start the worker ahead of the first load, so that load does not wait for its imports."""
+    async def warm(self, kind: str | None = None) -> None:
+        """Start the worker ahead of the first load, so that load does not wait for its imports (the planner
+        ``kind``'s too: the G-code planner's numpy and scipy took seconds of the first load on a loaded host)."""
+        if kind is not None:
+            self._kind = kind
         if self._child is None or self._child.process.returncode is not None:
-            self._child = await Child.start("tether.daemon.worker")
+            self._child = await Child.start("tether.daemon.worker", *([self._kind] if self._kind else []))
 
     @property
     def busy(self) -> bool:
@@ -45,7 +49,7 @@ class PreflightWorker:
         """Prepare ``source`` under ``settings`` in the worker; raises JobError, or PreflightCancelled."""
         if self._busy is not None:
             raise RuntimeError("a preflight is under way")
-        await self.warm()
+        await self.warm(settings.planner.kind)
         child = self._child
         assert child is not None
         busy = self._busy = asyncio.get_running_loop().create_future()
@@ -116,6 +120,8 @@ def main() -> int:
     sock = socket.socket(fileno=int(sys.argv[1]))
     become_child()
     listener = setup_logging("INFO")
+    for kind in sys.argv[2:]:  # imported now, before the first load waits for it
+        planner_class(kind)
     try:
         asyncio.run(_serve(sock))
     finally:
