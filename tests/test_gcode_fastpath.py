@@ -71,7 +71,8 @@ def plain_move(draw: st.DrawFn) -> str:
     if draw(st.integers(0, 3)):
         words = sorted(words, key="XYZEF".index)
     parts = [letter + (f"{draw(st.sampled_from([60, 720, 1200, 3600, 7200]))}" if letter == "F" else
-                       f"{draw(st.floats(-300, 300, allow_nan=False)):.{draw(st.integers(0, 5))}f}") for letter in words]
+                       f"{draw(st.floats(-300, 300, allow_nan=False)):.{draw(st.integers(0, 5))}f}")
+             for letter in words]
     return draw(st.sampled_from(["G1 ", "G1 ", "G0 "])) + " ".join(parts)
 
 
@@ -154,9 +155,9 @@ def test_fast_and_exact_paths_give_the_same_batches(text: str, cuts: list[int], 
         interpreter = BlockInterpreter(opts, np.array([0.0, 0.0, 100.0, 0.0]), batch_segments=batch)
         stream = io.BytesIO(data)
         if fast:
-            run = interpreter.run_blocks(_blocks(data, cuts), lambda o, n: read_blocks(stream, offset=o, number=n))
+            run = interpreter.run_blocks(_blocks(data, cuts), lambda o, n, f=stream: read_blocks(f, offset=o, number=n))
         else:
-            run = interpreter.run(read_lines(stream), lambda o, n: read_lines(stream, offset=o, number=n))
+            run = interpreter.run(read_lines(stream), lambda o, n, f=stream: read_lines(f, offset=o, number=n))
         batches, error = _run(interpreter, run)
         s = interpreter.stats
         results.append((batches, _error(error), s.moves, s.path_length_mm, s.extrude_length_mm, dict(s.unsupported),

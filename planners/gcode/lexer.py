@@ -88,11 +88,11 @@ def read_lines(stream: BinaryIO, *, offset: int = 0, number: int = 1,
     """(line number, byte offset, text without the line ending) of every line from byte ``offset``, which is the
     start of line ``number``. A line longer than ``max_line_bytes`` ends the reading with a GcodeError (see
     ``read_blocks``)."""
-    for number, offset, block in read_blocks(stream, offset=offset, number=number, max_line_bytes=max_line_bytes):
+    for first, at, block in read_blocks(stream, offset=offset, number=number, max_line_bytes=max_line_bytes):
         for text in block.split(b"\n"):
-            yield number, offset, text
-            offset += len(text) + 1
-            number += 1
+            yield first, at, text
+            at += len(text) + 1
+            first += 1
 
 
 def read_blocks(stream: BinaryIO, *, offset: int = 0, number: int = 1,

@@ -225,7 +225,8 @@ class Preflight:
         with np.errstate(invalid="ignore", divide="ignore"):
             bound2 = (fastest * fastest)[:, None] * far / (far + side2)
         below: npt.NDArray[np.bool_] = bound2 * (1.0 + 1e-6) <= self._peak2  # NaN (an anchor on the path): sampled
-        return ~below.all(axis=1)
+        needed: npt.NDArray[np.bool_] = ~np.all(below, axis=1)
+        return needed
 
     def finish(self, reader: ProgramReader) -> Report:
         r = self.report
