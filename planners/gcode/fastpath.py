@@ -80,27 +80,33 @@ class BlockInterpreter(Interpreter):
         seg_feed = feeds[moving] * self._frame[5]
         seg_line = (number + segment_rows).astype(float)
         seg_offset = (offset + start[segment_rows]).astype(float)
-        before = np.concatenate(([0], np.cumsum(moving)))  # segments before each move row
-        path = np.cumsum(np.concatenate(([self.stats.path_length_mm], lengths)))
-        extruded = np.cumsum(np.concatenate(([self.stats.extrude_length_mm], np.where(extruding, lengths, 0.0))))
+        seg_command = np.arange(self.command_count + 1, self.command_count + len(seg_end) + 1, dtype=float)
+        # At each neutral line (and the stretch's end): the segments before it, and the state after them, read
+        # out of the arrays at once (one conversion per stretch, not per line).
+        cut_rows = np.searchsorted(rows, [i for i, _ in neutral] + [hi])
+        before = np.concatenate(([0], np.cumsum(moving)))[cut_rows]
+        last = np.maximum(cut_rows - 1, 0)
+        path = np.cumsum(np.concatenate(([self.stats.path_length_mm], lengths)))[before]
+        extruded = np.cumsum(np.concatenate(([self.stats.extrude_length_mm],
+                                             np.where(extruding, lengths, 0.0))))[before]
+        states = zip(cut_rows.tolist(), before.tolist(), ends[last].tolist(), feeds[last].tolist(), path.tolist(),
+                     extruded.tolist(), strict=True)
         moves0, commands0 = self.stats.moves, self.command_count
         done_rows = done_segments = 0
-        cuts = np.searchsorted(rows, [i for i, _ in neutral] + [hi]).tolist()
-        for (i, command), cut in zip([*neutral, (hi, None)], cuts, strict=True):
+        for (i, command), (cut, segments, position, feed, path_mm, extruded_mm) in zip([*neutral, (hi, None)], states,
+                                                                                      strict=True):
             quiet = command is not None and command[0] not in HANDLED and self.options.unsupported != "error"
             if cut > done_rows and not quiet:
                 # The moves before this line are done before it runs (it may flush a batch, change the modal
                 # state the segments are made under, or stop the reading).
-                segments = int(before[cut])
                 part = slice(done_segments, segments)
                 self.command_count = commands0 + segments
-                self._extend(seg_end[part], seg_feed[part], seg_line[part], seg_offset[part],
-                             np.arange(commands0 + done_segments + 1, commands0 + segments + 1, dtype=float))
-                self.position = ends[cut - 1].tolist()
-                self.feed_mm_s = float(feeds[cut - 1])
+                self._extend(seg_end[part], seg_feed[part], seg_line[part], seg_offset[part], seg_command[part])
+                self.position = position
+                self.feed_mm_s = feed
                 self.stats.moves = moves0 + segments
-                self.stats.path_length_mm = float(path[segments])
-                self.stats.extrude_length_mm = float(extruded[segments])
+                self.stats.path_length_mm = path_mm
+                self.stats.extrude_length_mm = extruded_mm
                 done_rows, done_segments = cut, segments
             if command is not None:
                 self._read_line(number + i, offset + int(start[i]), block[start[i]:lexed.end[i]], command)
