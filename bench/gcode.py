@@ -9,7 +9,7 @@ opens the job): the time from sending ``load`` to its reply (the machine is then
 CPU hogs, each beside gcodeparser's parse-only time under the same conditions.
 
 ``python -m bench.gcode [--rounds 3] [--copies 50] [--smoke]`` (``--smoke``: the first 5,000 lines, one round,
-2 copies: that every part still runs, not its figures)
+2 copies, no CPU hogs: that every part still runs, not its figures)
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def main() -> None:
             program.write_bytes(b"".join(BENCHY.open("rb").readlines()[:5000]))
         throughput(program, args.rounds)
         memory(program, args.copies, Path(folder))
-        for hogs in (0, 2):
+        for hogs in (0,) if args.smoke else (0, 2):  # smoke: one tetherd start, not two
             ours, theirs = asyncio.run(load_times(program, args.rounds, hogs))
             print(f"  load to ready in tetherd, {'quiet' if not hogs else f'{hogs} CPU hogs'}:"
                   f"{' ' * (17 if not hogs else 13)}{ours:>10.3f} s    gcodeparser parse only {theirs:.3f} s: "
