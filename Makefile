@@ -104,6 +104,7 @@ bench-smoke: $(STAMP)
 	$(BIN)/python -m bench.wire --smoke
 	$(BIN)/python -m bench.cli --smoke
 	$(BIN)/python -m bench.recorder --smoke
+	$(BIN)/python -m bench.gcode --smoke
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 # docs.generate (the reference pages' generator) is checked with the packages it reads.

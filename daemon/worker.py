@@ -33,14 +33,20 @@ class PreflightWorker:
         self._early = early
         self._child: Child | None = None
         self._busy: asyncio.Future[Job] | None = None
+        self._kind: str | None = None  # the planner whose modules a new worker imports before it is asked
 
-    async def warm(self) -> None:
-        """Start the worker ahead of the first load, so that load does not wait for its imports. It runs at
-        PREFLIGHT_NICE from its first instruction: behind the soft side, far behind the core."""
+    async def warm(self, kind: str | None = None) -> None:
+        """Start the worker ahead of the first load, so that load does not wait for its imports (the planner
+        ``kind``'s too: the G-code planner's numpy and scipy took seconds of the first load on a loaded host). It
+        runs at PREFLIGHT_NICE from its first instruction: behind the soft side, far behind the core."""
+        if kind is not None:
+            self._kind = kind
         if self._child is None or self._child.process.returncode is not None:
             early, self._early = self._early, None
             spawned = early if early is not None else Spawned(WORKER_MODULE, nice=PREFLIGHT_NICE)
             self._child = await spawned.attach()
+            if self._kind is not None:
+                self._child.channel.send(self._kind)  # a planner kind: the worker imports it now
 
     @property
     def busy(self) -> bool:
@@ -50,7 +56,7 @@ class PreflightWorker:
         """Prepare ``source`` under ``settings`` in the worker; raises JobError, or PreflightCancelled."""
         if self._busy is not None:
             raise RuntimeError("a preflight is under way")
-        await self.warm()
+        await self.warm(settings.planner.kind)
         child = self._child
         assert child is not None
         busy = self._busy = asyncio.get_running_loop().create_future()
@@ -111,9 +117,13 @@ async def _serve(sock: socket.socket) -> None:
     channel = await Channel.over(sock)
     while True:
         try:
-            settings, source = await channel.receive()
+            message = await channel.receive()
         except ChannelClosed:
             return
+        if isinstance(message, str):  # a planner kind: its modules are imported now, before a load waits for them
+            planner_class(message)
+            continue
+        settings, source = message
         logging.getLogger("tether").setLevel(settings.logging.level)
         channel.send(_prepare(settings, source))
         await channel.drain()
