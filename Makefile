@@ -96,6 +96,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.physics
 	$(BIN)/python -m bench.web
 	$(BIN)/python -m bench.recorder
+	$(BIN)/python -m bench.startup
 
 # Each benchmark that has a tiny size, at that size: a broken benchmark is caught as it breaks (CI runs this).
 bench-smoke: $(STAMP)
@@ -105,6 +106,7 @@ bench-smoke: $(STAMP)
 	$(BIN)/python -m bench.cli --smoke
 	$(BIN)/python -m bench.recorder --smoke
 	$(BIN)/python -m bench.gcode --smoke
+	$(BIN)/python -m bench.startup --smoke
 
 # mypy cannot follow the editable install's import hook: give it a tree with the installed names.
 # docs.generate (the reference pages' generator) is checked with the packages it reads.

@@ -121,7 +121,7 @@ async def _serve(sock: socket.socket) -> None:
         except ChannelClosed:
             return
         if isinstance(message, str):  # a planner kind: its modules are imported now, before a load waits for them
-            planner_class(message)
+            planner_class(message).warm()
             continue
         settings, source = message
         logging.getLogger("tether").setLevel(settings.logging.level)

@@ -145,6 +145,11 @@ class Planner(ABC):
         where it was interrupted. Raises JobError when the record does not fit the job."""
         raise JobError("this planner cannot resume a job from the journal")
 
+    @classmethod  # noqa: B027 - optional hook, nothing to do by default
+    def warm(cls) -> None:
+        """Import now what ``prepare`` will need that the module does not import itself (the preflight worker
+        calls it as it starts, so that the first load does not wait for it)."""
+
     def pump(self, budget_s: float) -> None:  # noqa: B027 - optional hook, nothing to do by default
         """Work ahead between ticks (on the event loop, outside the tick) for at most about ``budget_s``: a
         streaming planner reads and plans the next part of its program here."""

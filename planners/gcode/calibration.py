@@ -27,15 +27,18 @@ from __future__ import annotations
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from tether.planners.base import FloatArray
 from tether.planners.gcode.cables import CableGeometry
 from tether.planners.gcode.flex import stretch_factor
+
+if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
 
 #: How close to the lowest anchor (mm) another anchor must be to count as on the floor (the default gauge plane).
 FLOOR_TOLERANCE_MM = 1.0
@@ -331,7 +334,7 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
     x0 = np.concatenate([geometry.anchors.ravel(), np.zeros(n), np.zeros(n if options.fit_scale else 0),
                          poses0.ravel()])
     # Plain least squares converges in a few steps from the settings; the robust fit then starts close.
-    plain = least_squares(problem.residuals, x0, jac=problem.jacobian, method="lm", x_scale="jac")
+    plain = _levenberg_marquardt(problem, x0)
     _check_determined(problem, problem.jacobian(plain.x))
     robust = _reweighted(problem, plain.x, options.outlier_mm / 5.0)
     flags = _flags(problem, robust, cables, names, geometry.anchors, options)
@@ -340,7 +343,7 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
             problem.mask[:, cables.index(f.cable)] = False
         else:
             problem.mask[names.index(f.sample), cables.index(f.cable)] = False
-    final = least_squares(problem.residuals, robust, jac=problem.jacobian, method="lm", x_scale="jac")
+    final = _levenberg_marquardt(problem, robust)
     jac = problem.jacobian(final.x)
     kept, normal = _check_determined(problem, jac)
     anchors, zeros, scales, poses = problem.unpack(final.x)
@@ -359,6 +362,14 @@ def solve(cables: tuple[str, ...], geometry: CableGeometry, readings_mm: FloatAr
                        np.sqrt(variances), flags)
 
 
+def _levenberg_marquardt(problem: _Problem, x0: FloatArray) -> OptimizeResult:
+    # scipy is imported here, not with the module: the simulators' process and the daemon import this module for
+    # its gauge alone, and scipy.optimize costs them most of a second at start-up.
+    from scipy.optimize import least_squares
+
+    return least_squares(problem.residuals, x0, jac=problem.jacobian, method="lm", x_scale="jac")
+
+
 def _reweighted(problem: _Problem, x: FloatArray, scale_mm: float, rounds: int = 8) -> FloatArray:
     """The soft-L1 fit by iteratively reweighted least squares (each round one MINPACK solve: much cheaper than
     scipy's robust trust region, whose dense decompositions spend most of their time starting BLAS threads):
@@ -366,7 +377,7 @@ def _reweighted(problem: _Problem, x: FloatArray, scale_mm: float, rounds: int =
     for _ in range(rounds):
         predicted, _ = problem.model(x)
         problem.weight = (1.0 + ((predicted - problem.readings) / scale_mm) ** 2) ** -0.25
-        x = least_squares(problem.residuals, x, jac=problem.jacobian, method="lm", x_scale="jac").x
+        x = _levenberg_marquardt(problem, x).x
     problem.weight = np.ones(problem.readings.shape)
     return x
 

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import nnls
 
 from tether.planners.base import FloatArray
 from tether.planners.gcode.cables import CableGeometry
@@ -77,6 +76,10 @@ class TensionCheck:
 
     def solve(self, point: FloatArray) -> TensionResult:
         """The exact test at one point."""
+        # Imported here: only the preflight's rare exact tests need scipy, and importing scipy.optimize with this
+        # module cost the core and tetherd most of a second at start-up.
+        from scipy.optimize import nnls
+
         low, high = self.limits.min_n, self.limits.max_n
         a = self._matrix(point)
         n = a.shape[1]
