@@ -55,7 +55,7 @@ demo-spider: $(STAMP) web
 test: $(STAMP) firmware-test web
 	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || [ -n "$$CHROMIUM" ] || \
 		echo "make test: no Chromium on this machine: the browser tests (tests/browser) will be SKIPPED"
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 # The end-to-end and hardware-in-loop tests again, with two CPU hogs at nice 0 keeping both cores busy.
 LOADED_TESTS = tests/test_core.py tests/test_e2e.py tests/hil/test_relay.py tests/hil/test_can.py
@@ -76,7 +76,7 @@ firmware-test: build/relay_core_test
 firmware:
 	bash $(RELAY)/build_mega.sh build/arduino_relay
 
-# 100k frames of hypothesis requests and random byte streams against a running tetherd (make test runs 3k).
+# 100k frames of hypothesis requests and random byte streams against a running tetherd (make test runs 1,500).
 fuzz: $(STAMP)
 	$(BIN)/python -m tests.fuzz --frames 100000
 

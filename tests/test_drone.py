@@ -335,7 +335,8 @@ def flights(draw: st.DrawFn) -> dict[str, Any]:
         "height_mm": draw(st.floats(200.0, 1500.0)), "climb_mm_s": draw(st.floats(300.0, 1000.0)),
         "climb_accel_mm_s2": draw(st.floats(150.0, 1000.0)), "turn_deg": draw(st.floats(-180.0, 180.0)),
         "yaw_rate_deg_s": yaw_rate, "yaw_accel_deg_s2": draw(st.floats(30.0, 170.0)), "speed_mm_s": speed,
-        "accel_mm_s2": draw(st.floats(100.0, 2000.0 - speed * math.radians(yaw_rate))),
+        # max(): the yaw rate's bound above leaves exactly 100 here, less a rounding error at the extreme.
+        "accel_mm_s2": draw(st.floats(100.0, max(100.0, 2000.0 - speed * math.radians(yaw_rate)))),
         "cruise_s": draw(st.floats(0.0, 12.0)), "finish": draw(st.sampled_from(["land", "hover"])),
     }
 

@@ -267,8 +267,11 @@ def test_a_relay_fault_mid_print_keeps_the_journal_and_the_job(tetherd: StartDae
             assert "winches" in st["reason"]
             st = await until(lambda: status(client), lambda s: all(a["velocity"] == 0.0 for a in s["axes"]),
                              timeout=10, what="the axes at rest")
-            record = Journal(tmp_path / "journal").read()
-            assert record is not None and record["state"] == "fault" and record["job"]["path"] == str(gcode)
+            # The journal is written off the event loop as the state changes: on a loaded host a moment after.
+            record = await until(lambda: asyncio.to_thread(Journal(tmp_path / "journal").read),
+                                 lambda r: r is not None and r["state"] == "fault", timeout=5,
+                                 what="the journal to record the fault")
+            assert record["job"]["path"] == str(gcode)
             assert record["planner"]["line"] > 4 and record["planner"]["sha256"] == st["planner"]["sha256"]
             await client.call("sim.inject", {"transport": "winches", "fault": "clear"})
             await until(lambda: client.call("clear"), lambda r: r["state"] == "ready", timeout=15,
