@@ -247,7 +247,7 @@ class Core:
         """Command name -> handler: a plain function replies at once, a coroutine when it is done."""
         return {
             "fire": self._fire, "estop": self._estop, "begin": self._begin,
-            "speed": self._speed, "restore": self._restore, "topics": self._topics,
+            "speed": self._speed, "extrude": self._extrude, "restore": self._restore, "topics": self._topics,
             "clear": self._clear, "method": self._method, "apply": self._apply, "fault": self.machine_fault,
         }
 
@@ -287,8 +287,15 @@ class Core:
         return view
 
     def _speed(self, factor: float) -> float:
+        return self._live_factor(self.machine.planner.set_speed, factor)
+
+    def _extrude(self, factor: float) -> float:
+        return self._live_factor(self.machine.planner.set_extrude, factor)
+
+    @staticmethod
+    def _live_factor(setter: Callable[[float], float], factor: float) -> float:
         try:
-            return self.machine.planner.set_speed(factor)
+            return setter(factor)
         except JobError as exc:
             raise RpcError(ErrorCode.INVALID_PARAMS, str(exc), {"field": "value"}) from None
 

@@ -657,10 +657,11 @@ class Service:
 
     async def _set(self, params: BaseModel, conn: Connection) -> m.SetResult:
         assert isinstance(params, m.SetParams)
-        if params.path == "speed_factor":
+        live = {"speed_factor": "speed", "extrude_factor": "extrude"}.get(params.path)
+        if live is not None:  # the planner's live factors, set in the core
             if not isinstance(params.value, int | float) or isinstance(params.value, bool):
-                raise RpcError(ErrorCode.INVALID_PARAMS, "speed_factor must be a number", {"field": "value"})
-            effective = await self._core_call("speed", float(params.value))
+                raise RpcError(ErrorCode.INVALID_PARAMS, f"{params.path} must be a number", {"field": "value"})
+            effective = await self._core_call(live, float(params.value))
             return m.SetResult(path=params.path, value=effective)
         try:
             new = with_value(self.settings, params.path, params.value)

@@ -178,6 +178,10 @@ class Planner(ABC):
     def speed_factor(self) -> float:
         return 1.0
 
+    def set_extrude(self, factor: float) -> float:
+        """Change the extrude factor (M221); returns the factor in force. Default: unsupported."""
+        raise JobError("this planner has no extrude factor")
+
     def snapshot(self) -> dict[str, Any]:
         """Planner-specific status for ``status`` and the journal."""
         return {}

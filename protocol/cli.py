@@ -565,12 +565,18 @@ def _definitions(command: CommandFactory) -> list[tuple[Sequence[str], Callable[
 
     def set_() -> None:
         sub = one_call("set", _render_set, lambda a: {"path": a.path, "value": a.value})
-        sub.add_argument("path", metavar="PATH", help="speed_factor, or a dotted settings field such as logging.level")
+        sub.add_argument("path", metavar="PATH", help="speed_factor, extrude_factor, or a dotted settings field such "
+                                                      "as logging.level")
         sub.add_argument("value", metavar="VALUE", type=json_or_string, help="JSON if it parses, else a string")
 
     def speed() -> None:
         sub = one_call("speed", _render_set, lambda a: {"path": "speed_factor", "value": a.factor}, method="set",
                        help="set the speed factor")
+        sub.add_argument("factor", metavar="FACTOR", type=_finite_float)
+
+    def extrude() -> None:
+        sub = one_call("extrude", _render_set, lambda a: {"path": "extrude_factor", "value": a.factor}, method="set",
+                       help="set the extrude factor (M221) of the running print, from now on")
         sub.add_argument("factor", metavar="FACTOR", type=_finite_float)
 
     def subscribe() -> None:
@@ -607,6 +613,7 @@ def _definitions(command: CommandFactory) -> list[tuple[Sequence[str], Callable[
         (["clear"], lambda: transition("clear")),
         (["set"], set_),
         (["speed"], speed),
+        (["extrude"], extrude),
         (["settings"], lambda: one_call("settings", _render_settings, method="settings.get")),
         (["reload"], lambda: one_call("reload", _render_reload)),
         (["subscribe"], subscribe),

@@ -177,12 +177,19 @@ MAX_SPEED_FACTOR = 100.0
 
 class SetParams(Message):
     path: str = Field(min_length=1, max_length=200,
-                      description="speed_factor, or a dotted settings field such as logging.level")
-    value: Any = Field(description=f"speed_factor: a number from {MIN_SPEED_FACTOR:g} to {MAX_SPEED_FACTOR:g}")
+                      description="speed_factor, extrude_factor, or a dotted settings field such as logging.level")
+    value: Any = Field(description=f"speed_factor: a number from {MIN_SPEED_FACTOR:g} to {MAX_SPEED_FACTOR:g}; "
+                                   "extrude_factor: a number within the planner's bounds (min_extrude_factor, "
+                                   "max_extrude_factor and the extruder's limits; the error names the one broken)")
 
     @field_validator("value")
     @classmethod
     def _speed_factor_in_range(cls, value: Any, info: ValidationInfo) -> Any:
+        if info.data.get("path") == "extrude_factor":
+            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+                raise PydanticCustomError("extrude_factor", "extrude_factor must be a number, got {got}",
+                                          {"got": repr(value)[:40]})
+            return float(value)  # its bounds are the planner's
         if info.data.get("path") != "speed_factor":
             return value  # a settings field: the settings model checks it
         number = isinstance(value, int | float) and not isinstance(value, bool)

@@ -147,10 +147,12 @@ def test_set_sends_the_parsed_value(stub: StubServer, tetherctl: Tetherctl) -> N
     assert tetherctl("--socket", stub.path, "set", "logging.level", "debug").out.strip() == 'logging.level = "debug"'
     assert tetherctl("--socket", stub.path, "set", "limits", '{"x": 10}').code == 0
     assert tetherctl("--socket", stub.path, "speed", "0.5").out.strip() == "speed_factor = 0.5"
+    assert tetherctl("--socket", stub.path, "extrude", "1.1").out.strip() == "extrude_factor = 1.1"
     assert stub.methods("set") == [
         {"path": "logging.level", "value": "debug"},
         {"path": "limits", "value": {"x": 10}},
         {"path": "speed_factor", "value": 0.5},
+        {"path": "extrude_factor", "value": 1.1},
     ]
 
 

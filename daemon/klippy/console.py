@@ -3,7 +3,7 @@
 Moves are never sent to the axes from here: a script's moves become one small G-code program, loaded and started
 as a job, so they get the preflight, the planner and the limits layer a print gets. While a job runs, anything
 that would move is refused with Klipper's kind of error text (nothing is queued behind a print); the live
-controls (M220, PAUSE, RESUME, CANCEL_PRINT, M112) act on the running job.
+controls (M220, M221, PAUSE, RESUME, CANCEL_PRINT, M112) act on the running job.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ HELP = {
     "G0/G1": "move (X Y Z E F), through the planner and limits as a one-command job",
     "G28": "travel to the home position", "G90/G91": "absolute / relative moves", "M82/M83": "absolute / "
     "relative extrusion", "G92": "set the position", "G4": "dwell (P ms)", "M114": "report the position",
-    "M220": "speed factor, live on a running print", "M221": "extrusion factor of console moves",
+    "M220": "speed factor, live on a running print", "M221": "extrusion factor, live on a running print",
     "M112": "emergency stop (latched in tether)", "M117": "display message", "M400": "wait for moves",
     "SDCARD_PRINT_FILE": "load FILENAME from the gcodes folder and start it", "SDCARD_RESET_FILE": "unload it",
     "PAUSE": "pause the print", "RESUME": "resume it", "CANCEL_PRINT": "cancel it",
@@ -270,13 +270,15 @@ class Console:
         if percent is None:
             self.respond(f"// extrude factor {self.modal.extrude_factor * 100.0:g}%")
             return
+        factor = percent / 100.0
         snap = self.service.snapshot
         if snap.job is not None and snap.state is not State.IDLE:
-            raise ConsoleError(f"M221 S{percent:g}: tether has no live extrusion factor; a print's M221 lives in "
-                               "its program (this one applies to console moves once no job runs)")
-        if percent <= 0:
+            # A print's: live from now on (the planner's bounds apply); console moves scale their own E.
+            result = await self.call("set", path="extrude_factor", value=factor)
+            factor = float(result.value)
+        elif percent <= 0:
             raise ConsoleError(f"M221 S{percent:g}: the extrude factor must be positive")
-        self.modal.extrude_factor = percent / 100.0
+        self.modal.extrude_factor = factor
 
     async def _estop(self, command: Command) -> None:
         await self.call("estop", reason="M112 from the console")
@@ -346,6 +348,8 @@ class Console:
         job.job_id = view.id if view is not None else None
         self.job = job
         await self._apply_speed()
+        if self.modal.extrude_factor != 1.0:  # the print's own E is unscaled: M221 applies live, as on Klipper
+            await self.call("set", path="extrude_factor", value=self.modal.extrude_factor)
         self.respond(f"File opened:{job.filename} Size:{job.size_bytes}")
         self.respond("File selected")
 

@@ -89,6 +89,9 @@ def build_all(ctx: Context) -> dict[str, dict[str, Any]]:
     low = [lo - o for lo, o in zip(opts.build_volume.min_mm, opts.origin_mm, strict=True)]
     high = [hi - o for hi, o in zip(opts.build_volume.max_mm, opts.origin_mm, strict=True)]
     speed_factor = snap.speed_factor if snap is not None and snap.job is not None else modal.speed_factor
+    # A print's factor is the planner's (set live); console moves scale their own E by the modal one.
+    live = snap.planner.get("extrude_factor") if snap is not None and snap.job is not None and printing else None
+    extrude_factor = float(live) if live is not None else modal.extrude_factor
     position = [*xyz, e_mm]
     out["toolhead"] = {
         "homed_axes": "xyz" if snap is not None and snap.state not in LATCHED else "",
@@ -100,7 +103,7 @@ def build_all(ctx: Context) -> dict[str, dict[str, Any]]:
     origin = modal.homing_origin_mm
     out["gcode_move"] = {
         "speed_factor": round(speed_factor, 4), "speed": round(modal.feed_mm_s * 60.0, 3),
-        "extrude_factor": round(modal.extrude_factor, 4), "absolute_coordinates": modal.absolute_coordinates,
+        "extrude_factor": round(extrude_factor, 4), "absolute_coordinates": modal.absolute_coordinates,
         "absolute_extrude": modal.absolute_extrude, "homing_origin": _r(origin), "position": _r(position),
         "gcode_position": _r([p - o for p, o in zip(position, origin, strict=True)])}
     out["pause_resume"] = {"is_paused": job is not None and job.state == "paused"}

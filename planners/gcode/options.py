@@ -102,6 +102,13 @@ class GcodeOptions(_Model):
     trim_speed_mm_s: float = Field(2.0, gt=0.0, description="how fast a trim is applied", json_schema_extra=LIVE)
     trim_accel_mm_s2: float = Field(20.0, gt=0.0, json_schema_extra=LIVE)
     max_speed_factor: float = Field(3.0, ge=1.0, le=10.0, json_schema_extra=LIVE)
+    min_extrude_factor: float = Field(0.5, gt=0.0, le=1.0, description="least live extrude factor (M221, "
+                                      "`set extrude_factor`)", json_schema_extra=LIVE)
+    max_extrude_factor: float = Field(2.0, ge=1.0, le=10.0, description="largest live extrude factor; the extruder "
+                                      "axis' limits over the path's E limits (axis_max_*.e) may bound it lower",
+                                      json_schema_extra=LIVE)
+    extrude_factor_rate_per_s: float = Field(0.5, gt=0.0, le=100.0, description="how fast a new extrude factor is "
+                                             "ramped to while the filament moves", json_schema_extra=LIVE)
     reverse_retract_mm: float = Field(1.0, ge=0.0, le=20.0, description="filament retracted once while "
                                       "reversing, and primed again before extruding")
     resume_clearance_mm: float = Field(10.0, ge=0.0, description="height above the highest point printed at which "

@@ -1,11 +1,11 @@
 """The G-code cable planner (``planner.kind = "gcode"``): streams a program onto N cables and an extruder.
 
 ``prepare`` (worker thread) hashes the file and runs the whole preflight, refusing a program with errors, points
-outside the build volume or a cable's range, or (by default) points the cables cannot hold. ``begin`` opens the
-file again and ``pump`` (between ticks) reads and plans ahead of the cursor; ``step`` follows the plan, maps the
-effector to cable lengths, adds the live trims, maps the path's E onto the extruder (``extruder.py``) and returns
-the setpoints. A resume from the journal first travels back onto the path (``approach.py``). Memory: the
-planning window is bounded; the executed path is kept for reverse (about 100 bytes a segment).
+outside the build volume or a cable's range, or (by default) points the cables cannot hold. ``begin`` opens the file
+again and ``pump`` (between ticks) reads and plans ahead of the cursor; ``step`` follows the plan, maps the effector
+to cable lengths, adds the live trims, maps the path's E onto the extruder (``extruder.py``, with the live extrude
+factor) and returns the setpoints. A resume from the journal first travels back onto the path (``approach.py``).
+Memory: the planning window is bounded; the executed path is kept for reverse (about 100 bytes a segment).
 """
 
 from __future__ import annotations
@@ -249,8 +249,8 @@ class GcodePlanner(Planner):
         return float(position[self._extruder]) if self._extruder is not None else 0.0
 
     def _open(self, job: GcodeJob, start: ResumePoint) -> None:
-        """Make ``job`` current from ``start``. Live overrides (speed factor, trims) belong to one job: each job
-        starts without them. A job whose file cannot be opened (or changed since its preflight) leaves the
+        """Make ``job`` current from ``start``. Live overrides (speed and extrude factors, trims) belong to one job:
+        each job starts without them. A job whose file cannot be opened (or changed since its preflight) leaves the
         current one as it was."""
         stream = job.open()
         self._close()
@@ -294,6 +294,9 @@ class GcodePlanner(Planner):
         self._open(job, start)
         self._speed = float(record.get("speed_factor", 1.0))
         self._runner.speed_factor = self._speed
+        # At rest: the factor the job had is in force at once.
+        factor = self._checked_extrude(float(record.get("extrude_factor", 1.0)))
+        self._extruding.factor = self._extruding.factor_target = factor
         self._trims.target = self._trims.value = np.array([record.get("trims_mm", {}).get(c, 0.0)
                                                            for c in self._opts.cables])
         self._read(time.perf_counter() + 2.0)
@@ -482,7 +485,8 @@ class GcodePlanner(Planner):
         point, velocity, at_rest = self._runner.step(dt_s, direction, stop)
         self._point = point
         distance = self._done_mm()
-        e, e_rate = self._extruding.axis(distance, float(point[3]), float(velocity[3]))
+        e, e_rate = self._extruding.axis(distance, float(point[3]), float(velocity[3]),
+                                         dt_s * self._opts.extrude_factor_rate_per_s)
         if velocity[3] > 0.0 and self._extruding.printing(distance):
             self._top_z_mm = max(self._top_z_mm if self._top_z_mm is not None else -math.inf, float(point[2]))
         estop = None
@@ -544,6 +548,51 @@ class GcodePlanner(Planner):
     def speed_factor(self) -> float:
         return self._speed
 
+    def extrude_bounds(self) -> tuple[float, float, str]:
+        """The live extrude factors allowed: (least, largest, what sets the largest). The extruder axis must follow
+        the path's fastest E (the axis_max_*.e limits) times the factor, and the ramp to it."""
+        opts = self._opts
+        high, why = opts.max_extrude_factor, "planner.options.max_extrude_factor"
+        if self._extruder is not None:
+            i = self._extruder
+            name = self.axes.names[i]
+            e_speed, e_accel = opts.axis_max_speed_mm_s.e, opts.axis_max_accel_mm_s2.e
+            axis_speed, axis_accel = float(self.axes.max_speed[i]), float(self.axes.max_accel[i])
+            by_speed = axis_speed / e_speed
+            # Ramping, the factor's rate times the E speed adds to the axis' acceleration.
+            by_accel = (axis_accel - opts.extrude_factor_rate_per_s * e_speed) / e_accel
+            if by_speed < high:
+                high, why = by_speed, (f"axis {name} moves {axis_speed:g} mm/s, the path's E up to {e_speed:g} mm/s "
+                                       "(axis_max_speed_mm_s.e)")
+            if by_accel < high:
+                high, why = by_accel, (f"axis {name} accelerates {axis_accel:g} mm/s², the path's E up to "
+                                       f"{e_accel:g} mm/s² (axis_max_accel_mm_s2.e) plus the factor's ramp")
+        return opts.min_extrude_factor, high, why
+
+    def _checked_extrude(self, factor: float) -> float:
+        """``factor``, or JobError naming the bound it breaks. 1 (the program's own extrusion) is always allowed."""
+        if self._extruder is None:
+            raise JobError("there is no extruder axis (planner.options.extruder_axis), so no extrude factor")
+        low, high, why = self.extrude_bounds()
+        if not math.isfinite(factor):
+            raise JobError(f"extrude factor must be a number, got {factor:g}")
+        if factor != 1.0 and factor < low:
+            raise JobError(f"extrude factor {factor:g} is below the least, {low:g} "
+                           "(planner.options.min_extrude_factor)")
+        if factor != 1.0 and factor > high:
+            raise JobError(f"extrude factor {factor:g} is above the largest, {high:.4g} ({why})")
+        return factor
+
+    def set_extrude(self, factor: float) -> float:
+        """The extrude factor from now on: it scales the extrusion still to come (ramped while the filament
+        moves), never what was laid already."""
+        self._extruding.factor_target = self._checked_extrude(factor)
+        return self._extruding.factor_target
+
+    @property
+    def extrude_factor(self) -> float:
+        return self._extruding.factor_target
+
     def trim(self, cable: str, mm: float, relative: bool = True) -> dict[str, float]:
         if cable not in self._opts.cables:
             raise JobError(f"no cable named {cable!r} (cables: {', '.join(self._opts.cables)})")
@@ -568,8 +617,9 @@ class GcodePlanner(Planner):
 
     def snapshot(self) -> dict[str, Any]:
         if self._job is None:
-            return {"trims_mm": self.trims()}
+            return {"trims_mm": self.trims(), "extrude_factor": self.extrude_factor}
         record = {"file": self._job.path, "sha256": self._job.sha256, "speed_factor": self._speed,
+                  "extrude_factor": self.extrude_factor,
                   "trims_mm": self.trims(), "slicer_percent": self._slicer_percent, "path_done_mm": self._done_mm(),
                   "top_z_mm": self._top_z_mm, "extruder": self._extruding.record()}
         resume = self._resume_record()
