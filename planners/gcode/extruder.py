@@ -35,6 +35,7 @@ class ExtruderMap:
     front_e_mm: float = 0.0  # the path's E there
     factor: float = 1.0  # the extrude factor in force (ramping to factor_target)
     factor_target: float = 1.0
+    moving: bool = False  # the axis followed a moving E at the last step
     retract: OffsetRamp = field(default_factory=lambda: OffsetRamp(1))  # 0, or -retract_mm when retracted
 
     def place(self, axis_e_mm: float, distance_mm: float, path_e_mm: float,
@@ -57,9 +58,10 @@ class ExtruderMap:
         its target in this step while the axis follows a moving E, and all the way otherwise."""
         ramp = float(self.retract.value[0]), float(self.retract.speed[0])
         printing = self.printing(distance_mm)
-        moving = printing and (path_e_rate != 0.0 or (distance_mm > self.front_mm and path_e_mm != self.front_e_mm))
+        self.moving = printing and (path_e_rate != 0.0 or (distance_mm > self.front_mm and
+                                                           path_e_mm != self.front_e_mm))
         change = self.factor_target - self.factor
-        self.factor = self.factor + math.copysign(min(abs(change), factor_step), change) if moving \
+        self.factor = self.factor + math.copysign(min(abs(change), factor_step), change) if self.moving \
             else self.factor_target
         if not printing:
             return self.base_mm + ramp[0], ramp[1]
@@ -68,6 +70,13 @@ class ExtruderMap:
             self.front_mm, self.front_e_mm = distance_mm, path_e_mm
         return self.base_mm + self.factor * (path_e_mm - self.front_e_mm) + ramp[0], \
             self.factor * path_e_rate + ramp[1]
+
+    def set_factor(self, factor: float) -> None:
+        """Head for ``factor``: at once while the filament stands (the machine may not step again before it
+        moves), else ramped by ``axis``."""
+        self.factor_target = factor
+        if not self.moving:
+            self.factor = factor
 
     def step_retract(self, dt_s: float, retracted: bool | None, max_speed: float, max_accel: float) -> None:
         """Head for retracted (True), primed (False) or stay (None), within the given limits."""

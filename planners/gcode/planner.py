@@ -295,8 +295,7 @@ class GcodePlanner(Planner):
         self._speed = float(record.get("speed_factor", 1.0))
         self._runner.speed_factor = self._speed
         # At rest: the factor the job had is in force at once.
-        factor = self._checked_extrude(float(record.get("extrude_factor", 1.0)))
-        self._extruding.factor = self._extruding.factor_target = factor
+        self._extruding.set_factor(self._checked_extrude(float(record.get("extrude_factor", 1.0))))
         self._trims.target = self._trims.value = np.array([record.get("trims_mm", {}).get(c, 0.0)
                                                            for c in self._opts.cables])
         self._read(time.perf_counter() + 2.0)
@@ -586,7 +585,7 @@ class GcodePlanner(Planner):
     def set_extrude(self, factor: float) -> float:
         """The extrude factor from now on: it scales the extrusion still to come (ramped while the filament
         moves), never what was laid already."""
-        self._extruding.factor_target = self._checked_extrude(factor)
+        self._extruding.set_factor(self._checked_extrude(factor))
         return self._extruding.factor_target
 
     @property
