@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tests.e2e_util import PRINTER9, printer9_sweep_text
+from tests.e2e_util import PRINTER9, printer9_sweep_text, rpc_sync
+from tests.moonraker_util import Sandbox
 from tether.daemon.klippy.console import Console
 from tether.daemon.klippy.framing import ETX, FrameError, Splitter, decode, encode
 from tether.daemon.klippy.gcode import Command, GcodeSyntaxError, parse_line, parse_script
@@ -207,3 +208,51 @@ def test_position_and_speed_from_the_cables(offset: tuple[float, float, float],
     effector = geometry.effector_mm(snap)
     assert effector == pytest.approx(point - np.array(geometry.options.origin_mm), abs=1e-6)
     assert geometry.speed_mm_s(snap, effector) == pytest.approx(float(np.linalg.norm(velocity)), rel=1e-3, abs=1e-3)
+
+
+# ----- the live factors through the endpoint ------------------------------------------------------------------
+
+
+async def _klippy(sock: str, requests: list[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Each request in turn on the Klippy socket, as Moonraker sends it; the replies (notifications skipped)."""
+    reader, writer = await asyncio.open_unix_connection(sock)
+    replies: list[dict[str, Any]] = []
+    try:
+        for number, (method, params) in enumerate(requests, 1):
+            writer.write(encode({"id": number, "method": method, "params": params}))
+            await writer.drain()
+            while True:
+                reply = decode((await asyncio.wait_for(reader.readuntil(ETX), 30.0))[:-1])
+                if reply.get("id") == number:
+                    replies.append(reply)
+                    break
+    finally:
+        writer.close()
+    return replies
+
+
+#: Ten slow laps of a 10 mm square under printer9's home (M83: 1 mm of E a side): tens of seconds of print.
+SLOW_LAPS = "G21\nG90\nM83\nG1 Z690 F3000\n" + 10 * (
+    "G1 X135 Y105 E1 F600\nG1 X135 Y115 E1\nG1 X125 Y115 E1\nG1 X125 Y105 E1\n")
+
+
+def test_m221_during_a_print_sets_the_live_extrude_factor_gcode_move_reports(tmp_path: Any) -> None:
+    box = Sandbox.create(tmp_path)
+    try:
+        box.start_tetherd()
+        (box.gcodes / "laps.gcode").write_text(SLOW_LAPS, encoding="utf-8")
+        query = ("objects/query", {"objects": {"gcode_move": ["extrude_factor"]}})
+        replies = asyncio.run(_klippy(box.klippy_socket, [
+            ("gcode/script", {"script": "SDCARD_PRINT_FILE FILENAME=laps.gcode"}), query,
+            ("gcode/script", {"script": "M221 S120"}), query,
+            ("gcode/script", {"script": "M221 S200"}), query]))
+        assert all("result" in r for r in replies[:4:2]) and "error" in replies[4], replies
+        factors = [r["result"]["status"]["gcode_move"]["extrude_factor"] for r in replies[1::2]]
+        assert factors == [1.0, 1.2, 1.2]  # the refused M221 S200 changed nothing
+        # printer9's extruder moves 150 mm/s, the path's E up to 120 mm/s: 125 % at most, and the error says why.
+        assert "above the largest, 1.25" in replies[4]["error"]["message"]
+        status = rpc_sync(box.tether_socket, "status", timeout=5.0)["result"]
+        assert status["state"] == "running" and status["planner"]["extrude_factor"] == 1.2
+        asyncio.run(_klippy(box.klippy_socket, [("pause_resume/cancel", {})]))
+    finally:
+        box.close()
