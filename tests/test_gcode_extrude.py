@@ -84,6 +84,8 @@ commands = st.lists(st.tuples(st.integers(1, 300), st.sampled_from(["pause", "re
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(commands)
 @example([(200, "factor", 1.25), (150, "reverse", 0.0), (100, "factor", 0.5), (50, "resume", 0.0)])
+@example([(1, "factor", 1.125), (294, "reverse", 0.0), (49, "resume", 0.0), (304, "resume", 0.0),
+          (107, "reverse", 0.0), (4, "pause", 0.0)])  # reversed back to the start: the job ends there
 def test_any_factor_changes_keep_e_continuous_and_lay_the_factor_times_the_program(
         sequence: list[tuple[int, str, float]]) -> None:
     driver, trace = start()
@@ -110,8 +112,10 @@ def test_any_factor_changes_keep_e_continuous_and_lay_the_factor_times_the_progr
         1 + 1e-9)
     assert not np.any(jumped & laying[:-1] & laying[1:])
     # What reached the filament: the program's E, each part at the factor it was first laid with (reverse
-    # retracts and primes the same amount, and lays nothing twice).
-    assert e[-1] - e[0] == pytest.approx(trace.first_pass_integral(), abs=1e-9)
+    # retracts and primes the same amount, and lays nothing twice). A job reversed back to its start ends there,
+    # possibly still retracted: the retraction held is not filament laid.
+    held_back = trace.planner._extruding.record()["retracted_mm"]
+    assert e[-1] + held_back - e[0] == pytest.approx(trace.first_pass_integral(), abs=1e-9)
 
 
 def test_a_factor_set_while_paused_applies_at_once_to_what_is_still_to_lay() -> None:
