@@ -183,7 +183,7 @@ def test_a_resume_from_the_journal_keeps_the_factor() -> None:
     # The axis came back at 0: the rest of the program, from the printed front, at the factor the job had.
     assert e[-1] == pytest.approx(1.2 * (total_e - record["extruder"]["front_e_mm"]), abs=1e-6)
     record["extrude_factor"] = 3.0  # a record beyond this machine's bound is refused before anything moves
-    with pytest.raises(JobError, match="above the largest, 1.25"):
+    with pytest.raises(JobError, match=r"above the largest, 1\.25"):
         restarted(program, record)
 
 
