@@ -209,6 +209,8 @@ LAPS = "G21\nG90\nM83\nG1 Z690 F3000\n" + 3 * (
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(commands)
 @example([(150, "reverse", 1.0), (100, "resume", 1.0)])
+@example([(1, "speed", 1.125), (294, "reverse", 1.0), (49, "resume", 1.0), (304, "resume", 1.0), (107, "reverse", 1.0),
+          (4, "pause", 1.0)])  # reversed in the last segment: forward again primes there, which is not its end
 def test_any_reverses_retract_at_most_once_and_extrude_the_program_once(sequence: list[tuple[int, str, float]]) -> None:
     driver = new_driver()
     rec = Recorder(driver)

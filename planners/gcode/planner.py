@@ -499,7 +499,11 @@ class GcodePlanner(Planner):
         if joining or motion is Motion.HOLD:
             finished = not joining and at_rest and self._extruding.retract.settled
         elif motion is Motion.FORWARD:
-            finished = at_rest and self._store.complete and cursor.index >= self._store.count - 1
+            # At rest is not the end: priming after a reverse, or turning round from one, stops in the last
+            # segment too; the job ends only at the path's end.
+            last = self._store.count - 1
+            finished = (at_rest and not priming and self._store.complete and cursor.index >= last >= 0
+                        and cursor.direction > 0 and cursor.s_mm >= float(self._store.row(last).length[0]) - 1e-9)
         else:
             finished = at_rest and cursor.index == 0 and cursor.s_mm <= 1e-9
         return self._result(dt_s, point[:3], velocity[:3], e, e_rate, finished, estop)
