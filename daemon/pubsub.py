@@ -49,6 +49,13 @@ class Topics:
     def __contains__(self, name: str) -> bool:
         return name in self._all()
 
+    def stamp(self, name: str) -> int | None:
+        """The stamp of the topic's newest sample; None when it has none yet, or no longer exists."""
+        try:
+            return self.encoded(name)[0]
+        except LookupError:  # KeyError too
+            return None
+
     def encoded(self, name: str) -> tuple[int, bytes]:
         """The topic's newest sample as (stamp, JSON). KeyError when the topic no longer exists, LookupError
         when it has no sample yet."""
@@ -74,7 +81,9 @@ class Subscription:
         self.period_s = 1.0 / rate_hz
         self.writer = writer
         self.missed = dict.fromkeys(names, 0)
-        self._sent_stamp: dict[str, int] = {}
+        # The newest sample of each topic now counts as sent: a subscriber's first sample is one taken after it
+        # subscribed, never one from before a command it has just had answered.
+        self._sent_stamp = {name: stamp for name in names if (stamp := hub.topics.stamp(name)) is not None}
         self.sent = 0
         self.next_due = 0.0
         hub.add(self)
