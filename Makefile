@@ -55,10 +55,11 @@ demo-spider: $(STAMP) web
 test: $(STAMP) firmware-test web
 	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || [ -n "$$CHROMIUM" ] || \
 		echo "make test: no Chromium on this machine: the browser tests (tests/browser) will be SKIPPED"
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
-# The end-to-end and hardware-in-loop tests again, with two CPU hogs at nice 0 keeping both cores busy.
-LOADED_TESTS = tests/test_core.py tests/test_e2e.py tests/hil/test_relay.py tests/hil/test_can.py
+# The core's and the hardware-in-loop tests again, with two CPU hogs at nice 0 keeping both cores busy (the end-to-end
+# tests run beside the other pytest process's in make test).
+LOADED_TESTS = tests/test_core.py tests/hil/test_relay.py tests/hil/test_can.py
 test-loaded: $(STAMP) web
 	$(BIN)/python -m tests.hogs -n 2 -- $(BIN)/python -m pytest -q -p no:cacheprovider $(LOADED_TESTS)
 
