@@ -330,13 +330,14 @@ def _sampled_beyond(flight: dict[str, Any], start: tuple[float, float], axis: st
 def flights(draw: st.DrawFn) -> dict[str, Any]:
     """Flights within every parameter limit of the example drone (so only their paths can be refused)."""
     speed = draw(st.floats(0.0, 3000.0))
-    yaw_rate = draw(st.floats(20.0, min(85.0, math.degrees(1900.0 / max(speed, 1.0)))))
+    # The turn's centripetal acceleration stays at most 1,898 mm/s², so accel_mm_s2 has at least 101 of the
+    # axes' 2,000 left: floating-point rounding at the edge cannot take the sum past the limit.
+    yaw_rate = draw(st.floats(20.0, min(85.0, math.degrees(1898.0 / max(speed, 1.0)))))
     return {  # short flights (most take 10 to 40 s), ticked through the machine
         "height_mm": draw(st.floats(200.0, 1500.0)), "climb_mm_s": draw(st.floats(300.0, 1000.0)),
         "climb_accel_mm_s2": draw(st.floats(150.0, 1000.0)), "turn_deg": draw(st.floats(-180.0, 180.0)),
         "yaw_rate_deg_s": yaw_rate, "yaw_accel_deg_s2": draw(st.floats(30.0, 170.0)), "speed_mm_s": speed,
-        # max(): the yaw rate's bound above leaves exactly 100 here, less a rounding error at the extreme.
-        "accel_mm_s2": draw(st.floats(100.0, max(100.0, 2000.0 - speed * math.radians(yaw_rate)))),
+        "accel_mm_s2": draw(st.floats(100.0, 1999.0 - speed * math.radians(yaw_rate))),
         "cruise_s": draw(st.floats(0.0, 12.0)), "finish": draw(st.sampled_from(["land", "hover"])),
     }
 
