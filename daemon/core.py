@@ -28,7 +28,7 @@ from pydantic import BaseModel
 from tether.daemon.channel import Channel, ChannelClosed, receive_before_loop
 from tether.daemon.logs import setup_logging
 from tether.daemon.loop import MotionLoop, TickInfo
-from tether.daemon.machine import MOTION, Machine, NotAtRest, WireBudgetExceeded, nan_to_none
+from tether.daemon.machine import MOTION, Machine, NotAtRest, TransportSlot, WireBudgetExceeded, nan_to_none
 from tether.daemon.settings import Settings
 from tether.daemon.snapshot import JobView, Snapshot
 from tether.daemon.spawn import become_child, renice
@@ -140,7 +140,7 @@ class Core:
     def _refresh_figures(self, now: float) -> None:
         self._stats_due = now + STATS_PERIOD_S
         self._loop_figures = self.loop.stats().model_dump()
-        self._transport_figures = [_transport_figures(slot.transport) for slot in self.machine.slots]
+        self._transport_figures = [_transport_figures(slot) for slot in self.machine.slots]
 
     def _pace(self, now: float) -> None:
         """Idle rate once nothing has moved for a while; the full rate the moment anything moves."""
@@ -405,8 +405,8 @@ class Core:
             loop_task.result()  # re-raise the loop's failure, now that the drives are safe
 
 
-def _transport_figures(transport: Any) -> dict[str, Any]:
-    budget = transport.wire_budget()
+def _transport_figures(slot: TransportSlot) -> dict[str, Any]:
+    transport, budget = slot.transport, slot.budget
     return {"name": transport.name, "kind": transport.kind, "state": transport.state.value,
             "reason": transport.reason, "max_rate_hz": budget.max_rate_hz if budget else None,
             "wire_budget": budget.detail if budget else None}

@@ -20,7 +20,7 @@ from tether.daemon.plugins import planner_class, transport_class
 from tether.daemon.safety import Limiter, LimitFault
 from tether.daemon.settings import Settings
 from tether.daemon.state import LATCHED, MOVING, Event, IllegalTransition, State, StateMachine
-from tether.daemon.transports.base import LinkState, Transport, TransportError, bound_axes
+from tether.daemon.transports.base import LinkState, Transport, TransportError, WireBudget, bound_axes
 from tether.planners.base import AxisSpec, Feedback, FloatArray, Job, Motion, Planner
 
 log = logging.getLogger(__name__)
@@ -55,6 +55,9 @@ class WireBudgetExceeded(Exception):
 class TransportSlot:
     transport: Transport
     indices: np.ndarray  # which machine axes it drives, in binding order
+    # What its link carries: fixed by its options and axes, worked out once (about a millisecond for the relay,
+    # which would otherwise be spent in every status refresh and at every start, between two ticks).
+    budget: WireBudget | None
 
 
 class Machine:
@@ -82,7 +85,7 @@ class Machine:
                 continue
             cls = transport_class(section.kind)
             transport = cls(name, cls.Options.model_validate(section.options), [b for _, b in bound])
-            slots.append(TransportSlot(transport, np.array([i for i, _ in bound], dtype=int)))
+            slots.append(TransportSlot(transport, np.array([i for i, _ in bound], dtype=int), transport.wire_budget()))
         return slots
 
     # ----- lifecycle -------------------------------------------------------------------------------------------
@@ -261,8 +264,8 @@ class Machine:
 
     def check_wire_budget(self) -> None:
         """Raises WireBudgetExceeded when a transport cannot carry a setpoint every tick at the loop rate."""
-        over = [(slot.transport.name, budget) for slot in self.slots
-                if (budget := slot.transport.wire_budget()) is not None and self.rate_hz > budget.max_rate_hz]
+        over = [(slot.transport.name, slot.budget) for slot in self.slots
+                if slot.budget is not None and self.rate_hz > slot.budget.max_rate_hz]
         if over:
             raise WireBudgetExceeded(
                 f"loop.rate_hz {self.rate_hz:g} Hz is more than the wire carries: " + "; ".join(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import functools
 import http.server
 import json
@@ -47,19 +48,22 @@ def moonraker_python() -> Path:
     venv = CACHE / f"moonraker-{MOONRAKER_VERSION}"
     python = venv / "bin" / "python"
     stamp = venv / ".installed"
-    if stamp.exists():
-        return python
-    shutil.rmtree(venv, ignore_errors=True)
     CACHE.mkdir(exist_ok=True)
-    steps = [[sys.executable, "-m", "venv", str(venv)],
-             [str(python), "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
-              f"moonraker=={MOONRAKER_VERSION}"]]
-    for step in steps:
-        done = subprocess.run(step, capture_output=True, text=True, timeout=900)
-        if done.returncode != 0:
-            pytest.fail(f"installing Moonraker {MOONRAKER_VERSION} failed ({' '.join(step)}):\n"
-                        f"{done.stdout[-3000:]}\n{done.stderr[-3000:]}", pytrace=False)
-    stamp.write_text(MOONRAKER_VERSION, encoding="utf-8")
+    # make test's two pytest processes may both get here first: one installs, the other waits for it.
+    with (CACHE / f"moonraker-{MOONRAKER_VERSION}.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if stamp.exists():
+            return python
+        shutil.rmtree(venv, ignore_errors=True)
+        steps = [[sys.executable, "-m", "venv", str(venv)],
+                 [str(python), "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
+                  f"moonraker=={MOONRAKER_VERSION}"]]
+        for step in steps:
+            done = subprocess.run(step, capture_output=True, text=True, timeout=900)
+            if done.returncode != 0:
+                pytest.fail(f"installing Moonraker {MOONRAKER_VERSION} failed ({' '.join(step)}):\n"
+                            f"{done.stdout[-3000:]}\n{done.stderr[-3000:]}", pytrace=False)
+        stamp.write_text(MOONRAKER_VERSION, encoding="utf-8")
     return python
 
 
