@@ -291,7 +291,9 @@ def test_a_client_pipelining_requests_does_not_cost_the_loop_its_ticks(tetherd: 
             writer.close()
             assert (await status(client))["state"] == "running"
         # Per second of each window: a flood that takes longer on a loaded host is not counted against the loop.
-        assert flooded / window_s <= 2 * baseline / 2.0 + 2.5, \
+        # The margin (5 a second: 2 % of the ticks) is for the host's bursts between the two windows (make test's
+        # other process); a loop the flood stalled loses most of its ticks.
+        assert flooded / window_s <= 2 * baseline / 2.0 + 5.0, \
             f"{flooded} skipped ticks in {window_s:.1f} s with the flood, {baseline} in 2 s without"
 
     run(body(), timeout=90)

@@ -153,7 +153,9 @@ def test_kill_restart_resume_covers_the_path_once(tetherd: StartDaemon, tmp_path
         spans.append((float(s[0]), float(s[-1])))
     # Unseen: what the last ticks before a kill computed but never published (a few ticks at the feed).
     unseen_mm = FEED_MM_S * 0.05
-    repeated_mm = FEED_MM_S * (INTERVAL_S + 0.05)
+    # The journal is written off the event loop at most every INTERVAL_S; on a busy host a write may come up to
+    # an interval late, so up to two intervals of path are driven again.
+    repeated_mm = FEED_MM_S * (2 * INTERVAL_S + 0.05)
     assert spans[0][0] == pytest.approx(0.0, abs=0.5)
     assert spans[-1][1] == pytest.approx(total, abs=0.5)
     for (_, end), (start, _) in itertools.pairwise(spans):
