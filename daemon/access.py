@@ -8,7 +8,9 @@ name, by user or by any of the groups the peer's process had when it connected, 
 
 from __future__ import annotations
 
+import asyncio
 import grp
+import logging
 import os
 import pwd
 import socket
@@ -16,6 +18,8 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from tether.daemon.settings import ServerSection
@@ -41,6 +45,17 @@ class Peer:
         """The credentials of the process at the other end of a connected Unix socket (SO_PEERCRED)."""
         pid, uid, gid = _UCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _UCRED.size))
         return cls(pid, uid, gid, frozenset({gid, *_peer_groups(sock, uid, gid)}))
+
+    @classmethod
+    def of_connection(cls, writer: asyncio.StreamWriter, socket_name: str) -> Peer | None:
+        """The peer of an accepted connection; None (the connection closed, and logged) when the kernel gives no
+        credentials, for a socket that serves no anonymous peer."""
+        try:
+            return cls.of(writer.get_extra_info("socket"))
+        except OSError as exc:
+            log.warning("%s: refusing a connection without peer credentials: %s", socket_name, exc)
+            writer.close()
+            return None
 
     @classmethod
     def myself(cls) -> Peer:

@@ -339,11 +339,8 @@ class Server:
     # ----- connections -----------------------------------------------------------------------------------------
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, protocol: _Protocol) -> None:
-        try:
-            peer = Peer.of(writer.get_extra_info("socket"))
-        except OSError as exc:
-            log.warning("refusing a connection without peer credentials: %s", exc)
-            writer.close()
+        peer = Peer.of_connection(writer, "tether socket")
+        if peer is None:
             return
         conn = Connection(writer, peer=peer, level=self.policy.level(peer) if self.policy else "control")
         self._set_budgets(conn)

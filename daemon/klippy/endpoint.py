@@ -127,11 +127,8 @@ class KlippyEndpoint:
     # ----- connections -----------------------------------------------------------------------------------------
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        try:
-            peer = Peer.of(writer.get_extra_info("socket"))
-        except OSError as exc:
-            log.warning("klippy socket: refusing a connection without peer credentials: %s", exc)
-            writer.close()
+        peer = Peer.of_connection(writer, "klippy socket")
+        if peer is None:
             return
         level = AccessPolicy.from_settings(self.service.settings.server).level(peer)
         if level == "none":
