@@ -22,6 +22,7 @@ from typing import IO, Any, Protocol, TypeVar
 import pytest
 
 from tether.protocol.client import Client
+from tether.protocol.errors import ErrorCode, RpcError
 
 REPO = Path(__file__).resolve().parents[1]
 PRINTER9 = REPO / "examples" / "printer9.toml"
@@ -290,6 +291,23 @@ async def until(
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}; last value: {value!r:.1500}")
         await asyncio.sleep(interval)
+
+
+async def clear_when_at_rest(client: Client, *, timeout: float = 15.0) -> dict[str, Any]:
+    """`clear` as a user retries it: refused as busy while the axes still brake after a fault, any other refusal
+    raised at once."""
+    async def attempt() -> dict[str, Any] | None:
+        try:
+            reply: dict[str, Any] = await client.call("clear")
+            return reply
+        except RpcError as exc:
+            if exc.code != ErrorCode.BUSY:
+                raise
+            return None
+
+    reply = await until(attempt, lambda r: r is not None, timeout=timeout, what="clear accepted once at rest")
+    assert reply is not None
+    return reply
 
 
 class RawConn:

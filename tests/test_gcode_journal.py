@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.e2e_util import PRINTER9, Daemon, StartDaemon, status, until, wait_state
+from tests.e2e_util import PRINTER9, Daemon, StartDaemon, clear_when_at_rest, status, until, wait_state
 from tests.gcode_util import HOME, ORIGIN, distance_to_path
 from tether.daemon.journal import Journal, default_path
 from tether.planners.gcode.cables import CableGeometry
@@ -276,8 +276,7 @@ def test_a_relay_fault_mid_print_keeps_the_journal_and_the_job(tetherd: StartDae
             assert record["job"]["path"] == str(gcode)
             assert record["planner"]["line"] > 4 and record["planner"]["sha256"] == st["planner"]["sha256"]
             await client.call("sim.inject", {"transport": "winches", "fault": "clear"})
-            await until(lambda: client.call("clear"), lambda r: r["state"] == "ready", timeout=15,
-                        what="clear to be accepted once the link is back")
+            assert (await clear_when_at_rest(client))["state"] == "ready"
             await client.call("start")
             done = await wait_state(client, "idle", timeout=60)
             assert done["reason"] is None

@@ -70,6 +70,10 @@ def idle(box: Sandbox) -> None:
         box.http("POST", "/printer/print/cancel", b"")
     box.wait("tether idle", lambda: tether(box)["state"], lambda s: s == "idle", timeout=30)
     box.wait_klippy("ready")
+    # Moonraker learns a print's end from the next status update (4 a second), not from our queries: until it
+    # has, it takes the printer for busy and an upload with print=true does not start.
+    box.wait("Moonraker's last job finished", lambda: box.get("/server/history/list?limit=1")["jobs"],
+             lambda jobs: not jobs or jobs[0]["status"] != "in_progress", timeout=10)
 
 
 def test_moonraker_finds_a_ready_printer_with_the_objects_clients_read(box: Sandbox) -> None:

@@ -23,7 +23,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-from tests.e2e_util import PRINTER9, REPO, Daemon, StartDaemon, status, until, wait_state
+from tests.e2e_util import PRINTER9, REPO, Daemon, StartDaemon, clear_when_at_rest, status, until, wait_state
 from tether.protocol.cli import main as tetherctl
 from tether.protocol.client import Client
 from tether.protocol.connect import ConnectionLost
@@ -175,8 +175,7 @@ def test_a_vase_print_is_recorded_tick_by_tick_with_every_command_and_the_fault(
             await client.call("sim.inject", {"transport": "winches", "fault": "heartbeat_stop"})
             await wait_state(client, "fault", timeout=15)
             await client.call("sim.inject", {"transport": "winches", "fault": "clear"})
-            await until(lambda: client.call("clear"), lambda r: r["state"] == "ready", timeout=15,
-                        what="clear accepted once the link is back")
+            assert (await clear_when_at_rest(client))["state"] == "ready"
             await client.call("resume")
             await wait_state(client, "idle", timeout=60)
             await asyncio.sleep(0.3)

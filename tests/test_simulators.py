@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.e2e_util import REPO, StartDaemon, run, until
+from tests.e2e_util import REPO, StartDaemon, clear_when_at_rest, run, until
 from tests.gcode_util import SQUARE
 from tests.machine_util import EXAMPLES
 from tether.daemon.machine import Machine, WireBudgetExceeded
@@ -354,8 +354,7 @@ def test_tetherd_reports_a_dead_simulator_process_and_a_reload_brings_new_device
                 await client.call("sim.inject", {"transport": "winches", "fault": "drop"})
             assert info.value.code == ErrorCode.NOT_FOUND
             await client.call("reload")  # a new simulator process, new devices: the machine is rebuilt on them
-            await until(lambda: client.call("clear"), lambda r: r["state"] == "idle", timeout=10.0,
-                        what="clear to bring the machine back")
+            assert (await clear_when_at_rest(client))["state"] == "idle"
             assert (await client.call("status"))["transports"][0]["state"] == "active"
         assert re.search(rf"simulator process \(pid {child}\) is gone: it was killed by SIGKILL", daemon.stderr())
 

@@ -10,11 +10,11 @@ from typing import Any
 
 import pytest
 
-from tests.e2e_util import REPO, run, until
+from tests.e2e_util import REPO, clear_when_at_rest, run, until
 from tests.gcode_util import SQUARE
 from tests.hil.conftest import HilDaemon, StartHil
 from tether.protocol.client import Client
-from tether.protocol.errors import ErrorCode, RpcError
+from tether.protocol.errors import RpcError
 
 pytestmark = [pytest.mark.slow, pytest.mark.hil]
 
@@ -45,21 +45,6 @@ async def wait_state(client: Client, state: str, timeout: float = 15.0) -> dict[
 async def at_rest(client: Client) -> dict[str, Any]:
     return await until(lambda: status(client), lambda s: all(abs(a["velocity"]) < 1e-9 for a in s["axes"]),
                        timeout=10.0, what="every axis at rest")
-
-
-async def clear_when_at_rest(client: Client) -> dict[str, Any]:
-    async def attempt() -> dict[str, Any] | None:
-        try:
-            reply: dict[str, Any] = await client.call("clear")
-            return reply
-        except RpcError as exc:
-            if exc.code != ErrorCode.BUSY:
-                raise
-            return None
-
-    reply = await until(attempt, lambda r: r is not None, timeout=10.0, what="clear accepted")
-    assert reply is not None
-    return reply
 
 
 def test_printer_job_over_can(hil: StartHil) -> None:
