@@ -6,7 +6,9 @@ For each stressor in turn, a fresh tetherd --sim prints on the simulated printer
 runs; root's e-stop ends the phase. The peer, in the same run and under the same stressor, is a bare loop: an
 asyncio.sleep loop at 250 Hz in a process of its own, timed against the same absolute deadlines. For both: ticks
 missed (deadlines skipped, or for the bare loop more than a period late), late ticks (a quarter period or more),
-p99 and max lateness as a share of the period. For tetherd also link faults and the e-stop's latency in ticks, from
+p99 and max lateness as a share of the period. For tetherd also how many of its missed ticks came while the core
+was off the CPU (not scheduled: its own work did not make it late), the hypervisor's steal time over the phase
+(the VM's CPUs wanted to run and the host ran another guest), link faults and the e-stop's latency in ticks, from
 connecting to the drives cut (the core's own stamp) and to the reply read, over the period.
 
 Stressors: (a) load and preflight of the Benchy (89k lines), then print it; (b) one client pipelining 2,000
@@ -234,6 +236,13 @@ PHASES = [
 # ----- one phase ---------------------------------------------------------------------------------------------
 
 
+def steal_s() -> float:
+    """CPU time the hypervisor gave other guests while this VM's CPUs wanted to run (all CPUs, /proc/stat)."""
+    with open("/proc/stat") as stat:
+        fields = stat.readline().split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
     folder = Path(tempfile.mkdtemp(prefix="ti", dir="/tmp"))
     os.chmod(folder, 0o755)
@@ -246,6 +255,7 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
             await asyncio.sleep(0.5)
             await client.call("clear")
         program = BENCHY if phase.program == "benchy" else vase
+        stolen = steal_s()
         stress = asyncio.ensure_future(phase.stress(rig))
         await client.call("load", {"path": str(program)}, timeout=120)
         await client.call("start")
@@ -264,7 +274,8 @@ async def run_phase(phase: Phase, seconds: float, vase: Path) -> dict[str, Any]:
         out, _ = bare.communicate(timeout=30)
         peer = json.loads(out)
         loop = status["loop"]
-        return {"name": phase.name, "missed": loop["skipped_ticks"], "late": loop["late_ticks"],
+        return {"name": phase.name, "missed": loop["skipped_ticks"], "off_cpu": loop["skipped_off_cpu"],
+                "steal_ms": (steal_s() - stolen) * 1e3, "late": loop["late_ticks"],
                 "p99": loop["lateness_p99_us"] / (PERIOD_S * 1e4), "max": loop["lateness_max_us"] / (PERIOD_S * 1e4),
                 "faults": rig.faults(),
                 # From connecting to the drives cut (the core's clock is this host's), and to the reply.
@@ -325,12 +336,14 @@ async def main(seconds: float, smoke: bool) -> None:
     if smoke:
         phases = [PHASES[0], PHASES[2]]
     print(f"printer9 --sim at {RATE_HZ:g} Hz, {seconds:g} s a phase; peer: a bare asyncio.sleep loop in the same run")
-    print(f"{'stressor':<32}{'missed':>7}{'late':>6}{'p99':>7}{'max':>8}{'faults':>7}{'e-stop':>8}{'reply':>8}   |"
+    print(f"{'stressor':<32}{'missed':>7}{'off-cpu':>8}{'steal':>8}{'late':>6}{'p99':>7}{'max':>8}{'faults':>7}"
+          f"{'e-stop':>8}{'reply':>8}   |"
           f"{'peer missed':>12}{'late':>6}{'p99':>7}{'max':>8}")
     for phase in phases:
         row = await run_phase(phase, seconds, vase)
         peer = row["peer"]
-        print(f"{row['name']:<32}{row['missed']:>7}{row['late']:>6}{row['p99']:>6.0f}%{row['max']:>7.0f}%"
+        print(f"{row['name']:<32}{row['missed']:>7}{row['off_cpu']:>8}{row['steal_ms']:>5.0f} ms{row['late']:>6}"
+              f"{row['p99']:>6.0f}%{row['max']:>7.0f}%"
               f"{row['faults']:>7}{row['estop']:>6.2f} t{row['reply']:>6.2f} t   |"
               f"{peer['skipped']:>12}{peer['late']:>6}"
               f"{peer['p99_us'] / (PERIOD_S * 1e4):>6.0f}%{peer['max_us'] / (PERIOD_S * 1e4):>7.0f}%")

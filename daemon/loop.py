@@ -92,6 +92,7 @@ class MotionLoop:
         self._deadline = 0
         self._prev_deadline = 0
         self._pending_skipped = 0
+        self._step_cpu_ns = 0  # the process's CPU time at the last step: what a fall behind is judged by
 
     @property
     def rate_hz(self) -> float:
@@ -157,6 +158,7 @@ class MotionLoop:
             self._apply_requested_rate()
             self._index = 0
             self._pending_skipped = 0
+            self._step_cpu_ns = time.process_time_ns()
             self._deadline = time.monotonic_ns()
             self._prev_deadline = self._deadline - self._period
             self._arm()
@@ -182,6 +184,7 @@ class MotionLoop:
             ticks=s.ticks,
             late_ticks=s.late_ticks,
             skipped_ticks=s.skipped_ticks,
+            skipped_off_cpu=s.skipped_off_cpu,
             lateness_p50_us=lateness.p50_ns / 1e3,
             lateness_p99_us=lateness.p99_ns / 1e3,
             lateness_max_us=lateness.max_ns / 1e3,
@@ -243,6 +246,7 @@ class MotionLoop:
 
     def _step(self) -> None:
         now = time.monotonic_ns()
+        cpu_ns, self._step_cpu_ns = self._step_cpu_ns, time.process_time_ns()
         deadline = self._deadline
         period = self._period
         behind = now - deadline
@@ -250,6 +254,10 @@ class MotionLoop:
             # Too late to be useful: drop every deadline already passed and wait for the next on the grid.
             missed = behind // period + 1
             self._stats.skipped_ticks += missed
+            # Own work since the last step (a long tick, a long callback between ticks) shows as CPU time at
+            # least as long as the delay; a process that was not running when it should have used little.
+            if (self._step_cpu_ns - cpu_ns) * 2 < behind:
+                self._stats.skipped_off_cpu += missed
             self._pending_skipped += missed
             self._index += missed
             self._deadline = deadline + missed * period

@@ -75,6 +75,7 @@ class TickStats:
         self.ticks = 0
         self.late_ticks = 0
         self.skipped_ticks = 0
+        self.skipped_off_cpu = 0  # of skipped_ticks: behind while the process was not running
         self.gc_collections = 0
         self.gc_in_tick = 0
 
@@ -92,5 +93,6 @@ class TickStats:
         self.ticks = 0
         self.late_ticks = 0
         self.skipped_ticks = 0
+        self.skipped_off_cpu = 0
         self.gc_collections = 0
         self.gc_in_tick = 0

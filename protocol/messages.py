@@ -103,6 +103,9 @@ class LoopStats(Result):
     ticks: int
     late_ticks: int = Field(description="ticks that started after their deadline plus the late threshold")
     skipped_ticks: int = Field(description="ticks dropped because the loop fell more than a period behind")
+    skipped_off_cpu: int = Field(0, description="of the skipped ticks, those the loop fell behind on while its "
+                                 "process was off the CPU (not scheduled, or blocked in a system call), not "
+                                 "running its own work: the host's doing, where the rest are the process' own")
     lateness_p50_us: float
     lateness_p99_us: float
     lateness_max_us: float

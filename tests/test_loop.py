@@ -176,6 +176,32 @@ def test_overrun_skips_passed_deadlines_and_a_smaller_overrun_is_late(run: Runne
     assert stats.late_ticks == sum(info.started_ns - info.deadline_ns >= late_ns for info in infos)
 
 
+def test_skips_are_told_apart_by_whether_the_process_ran_or_was_off_the_cpu(run: Runner[Any]) -> None:
+    """A tick that computes past its deadlines is the loop's own doing; one that waits in a system call (as a
+    process the host does not schedule) is not: `skipped_off_cpu` counts only the second kind."""
+    rate = 50.0
+    period = period_ns(rate)
+    executed = [0]
+
+    def body(loop: MotionLoop, info: TickInfo) -> None:
+        number = executed[0]
+        executed[0] += 1
+        if number == 3:  # three periods of CPU time: the process' own work
+            until = time.process_time_ns() + 3 * period
+            while time.process_time_ns() < until:
+                pass
+        elif number == 8:  # three periods asleep in the kernel
+            time.sleep(3 * period / 1e9)
+
+    loop, infos = run_ticks(run, rate, 14, body)
+    own, away = infos[4].skipped, infos[9].skipped
+    assert own >= 2 and away >= 2
+    stats = loop.stats()
+    # Other ticks a loaded machine skips only add to one count or the other.
+    assert stats.skipped_ticks - stats.skipped_off_cpu >= own
+    assert stats.skipped_off_cpu >= away
+
+
 def test_request_rate_inside_a_tick_applies_from_the_next_tick(run: Runner[Any]) -> None:
     rates: list[float] = []
 
