@@ -39,8 +39,10 @@ from tether.protocol.errors import ErrorCode, RpcError
 
 log = logging.getLogger("tether.daemon.core")
 
-#: Loop figures and transport states are summarised this often (a percentile sort costs tens of µs).
+#: Loop figures and transport states are summarised this often (a percentile sort costs tens of µs); at rest
+#: less often, since nothing moves and the counts (merged into every snapshot) stay current anyway.
 STATS_PERIOD_S = 0.1
+RESTING_STATS_PERIOD_S = 1.0
 #: Unread snapshot bytes beyond which the core drops snapshots instead of buffering them.
 MAX_BACKLOG_BYTES = 1 << 20
 #: Nothing has moved for this long: the loop drops to its idle rate.
@@ -138,7 +140,7 @@ class Core:
         self.channel.send(("snap", self.snapshot(info, now, samples)))
 
     def _refresh_figures(self, now: float) -> None:
-        self._stats_due = now + STATS_PERIOD_S
+        self._stats_due = now + (RESTING_STATS_PERIOD_S if self.loop.idle else STATS_PERIOD_S)
         self._loop_figures = self.loop.stats().model_dump()
         self._transport_figures = [_transport_figures(slot) for slot in self.machine.slots]
 
@@ -148,6 +150,7 @@ class Core:
             self._still_since = None
             if self.loop.idle:
                 self.loop.wake()
+                self._stats_due = now  # the resting summary may be a second old: the moving figures start now
         elif self._still_since is None:
             self._still_since = now
         elif not self.loop.idle and now - self._still_since >= IDLE_AFTER_S:

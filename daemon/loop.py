@@ -201,7 +201,8 @@ class MotionLoop:
     def counts(self) -> dict[str, int]:
         """The tick counters alone: cheap enough for every tick (stats() sorts for percentiles)."""
         s = self._stats
-        return {"ticks": s.ticks, "late_ticks": s.late_ticks, "skipped_ticks": s.skipped_ticks}
+        return {"ticks": s.ticks, "late_ticks": s.late_ticks, "skipped_ticks": s.skipped_ticks,
+                "skipped_off_cpu": s.skipped_off_cpu}
 
     def reset_stats(self) -> None:
         self._stats.reset()

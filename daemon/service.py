@@ -409,9 +409,11 @@ class Service:
     # ----- settings --------------------------------------------------------------------------------------------
 
     async def _watch_settings(self) -> None:
-        # Watch the folder: editors replace the file by renaming, which a watch on the file itself would lose.
+        # Watch the folder: editors replace the file by renaming, which a watch on the file itself would lose. The
+        # watcher's thread wakes (and takes the GIL) every step: 250 ms keeps an idle tetherd's cost down and still
+        # reloads within half a second of a save.
         folder = os.path.dirname(os.path.abspath(self.source))
-        async for changes in awatch(folder, debounce=200, step=50):
+        async for changes in awatch(folder, debounce=250, step=250):
             if any(os.path.abspath(path) == os.path.abspath(self.source) for _, path in changes):
                 await self._reload_logged("file change")
 

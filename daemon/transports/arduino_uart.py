@@ -146,7 +146,8 @@ class ArduinoUartTransport(Transport):
         now = time.monotonic()
         self.last_feedback_s = now
         self.last_heartbeat_s = now
-        self.last_write_s = 0.0
+        self.last_write_s = 0.0  # the last setpoint frame
+        self.last_sent_s = 0.0  # the last frame of any kind
         self.relay_status: rp.RelayHeartbeat | None = None
         self._acks: dict[int, asyncio.Future[None]] = {}
         self._feedback_waiter: asyncio.Future[None] | None = None
@@ -285,6 +286,7 @@ class ArduinoUartTransport(Transport):
             return
         self._link.write(rp.encode_frame(self.seq, ftype, payload))
         self.seq = (self.seq + 1) & 0xFF
+        self.last_sent_s = time.monotonic()
 
     def feedback(self) -> tuple[FloatArray, FloatArray]:
         return self.position, self.velocity
@@ -382,10 +384,13 @@ class ArduinoUartTransport(Transport):
         super()._fail(reason)
 
     async def _watch(self) -> None:
-        """Heartbeats out; relay heartbeats and feedback watched."""
+        """Heartbeats out; relay heartbeats and feedback watched. Any frame feeds the relay's host-silence
+        watchdog, so a heartbeat goes out only when nothing else has for a period: while setpoints flow (every
+        tick, 10 Hz at rest) most heartbeats would be writes that say nothing new."""
         opts = self.opts
         while True:
-            self._send(rp.FrameType.HEARTBEAT)
+            if time.monotonic() - self.last_sent_s >= opts.heartbeat_s:
+                self._send(rp.FrameType.HEARTBEAT)
             asleep = time.monotonic()
             await asyncio.sleep(opts.heartbeat_s)
             now = time.monotonic()

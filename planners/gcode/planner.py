@@ -48,7 +48,7 @@ from tether.planners.gcode.preflight import CableRange, Report, preflight
 from tether.planners.gcode.ramp import OffsetRamp
 from tether.planners.gcode.runner import PathStore, Runner
 from tether.planners.gcode.stream import ProgramReader, ResumePoint, start_point
-from tether.planners.gcode.tension import TensionCheck
+from tether.planners.gcode.tension import TensionCheck, TensionResult
 
 log = logging.getLogger(__name__)
 
@@ -193,6 +193,7 @@ class GcodePlanner(Planner):
         self._flex = (FlexCompensation(TensionCheck(self._geometry, options.tension()), stiffness, options.pretension_n)
                       if options.flex_compensation and stiffness is not None else None)
         self._point = np.array([*options.home_mm, 0.0])  # x, y, z, e of the last step, for the `print` topic
+        self._held: tuple[tuple[float, float, float], TensionResult] | None = None  # the last sample's tensions
 
     @classmethod
     def check_axes(cls, options: BaseModel, axes: AxisSpec) -> list[tuple[str, str]]:
@@ -643,10 +644,18 @@ class GcodePlanner(Planner):
                                   "progress": self.progress_share(), "tension_min_n": self._opts.tension_min_n,
                                   "tension_max_n": self._opts.tension_max_n}
         if self._tension is not None:
-            held = self._tension.lightest(self._point[:3])
+            held = self._held_tensions((x, y, z))
             sample["tensions_n"] = [round(float(t), 3) for t in held.tensions_n]
             sample["tension_feasible"] = held.feasible
         return sample
+
+    def _held_tensions(self, point: tuple[float, float, float]) -> TensionResult:
+        """The tensions at ``point``, solved again only when the effector has moved (a machine at rest is sampled
+        every tick of its idle rate)."""
+        assert self._tension is not None
+        if self._held is None or self._held[0] != point:
+            self._held = (point, self._tension.lightest(np.array(point)))
+        return self._held[1]
 
     def progress_share(self) -> float:
         if self._job is None:
