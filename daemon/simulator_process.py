@@ -53,6 +53,10 @@ class RemotePrepared:
 # ----- the daemon's side -----------------------------------------------------------------------------------------
 
 
+def _gone(child: Child) -> str:
+    return f"the simulator process (pid {child.pid}) is gone: {child.exit_reason()}"
+
+
 class SimulatorProcess:
     def __init__(self, early: tuple[Spawned, str] | None = None) -> None:
         """``early``: the process tetherd started first thing, and its folder, to use before starting one."""
@@ -91,7 +95,7 @@ class SimulatorProcess:
         await child.process.wait()
         if self._stopping:
             return
-        self._gone = f"the simulator process (pid {child.pid}) is gone: {child.exit_reason()}"
+        self._gone = _gone(child)
         log.error("%s; every simulated device went with it, and their transports fault when their links do",
                   self._gone)
         child.channel.close()
@@ -100,8 +104,10 @@ class SimulatorProcess:
     async def _call(self, method: str, *args: object) -> Any:
         async with self._lock:
             child = self.child
-            if child is None or not self.alive():
+            if child is None:
                 raise SimulatorsGone(self._gone or "the simulator process is not running")
+            if not self.alive():  # its exit may be seen here before _watch_exit has run and said why
+                raise SimulatorsGone(self._gone or _gone(child))
             try:
                 async with asyncio.timeout(CALL_TIMEOUT_S):
                     child.channel.send((method, args))
@@ -116,8 +122,7 @@ class SimulatorProcess:
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(EXIT_TIMEOUT_S):
                         await child.process.wait()
-                raise SimulatorsGone(self._gone or f"the simulator process (pid {child.pid}) is gone: "
-                                     f"{child.exit_reason()}") from None
+                raise SimulatorsGone(self._gone or _gone(child)) from None
         return _unwrap(reply)
 
     async def prepare(self, settings: Settings, source: str = "--sim") -> RemotePrepared:

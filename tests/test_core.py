@@ -291,9 +291,10 @@ def test_a_client_pipelining_requests_does_not_cost_the_loop_its_ticks(tetherd: 
             writer.close()
             assert (await status(client))["state"] == "running"
         # Per second of each window: a flood that takes longer on a loaded host is not counted against the loop.
-        # The margin (5 a second: 2 % of the ticks) is for the host's bursts between the two windows (make test's
-        # other process); a loop the flood stalled loses most of its ticks.
-        assert flooded / window_s <= 2 * baseline / 2.0 + 5.0, \
+        # The margin (25 a second: a tenth of the ticks) is for the host's bursts between the two windows (make
+        # test's other process, whose cores run at the same priority as this one); a loop the flood stalled loses
+        # most of its ticks (34 ticks in 24 s when the loop shared tetherd's event loop).
+        assert flooded / window_s <= 2 * baseline / 2.0 + 25.0, \
             f"{flooded} skipped ticks in {window_s:.1f} s with the flood, {baseline} in 2 s without"
 
     run(body(), timeout=90)

@@ -73,9 +73,13 @@ async def running_with_progress(client: Client, at_least: float, timeout: float 
 
 async def held_still(client: Client, samples: int = 4, spacing_s: float = 0.08, *,
                      zero_velocity: bool = True) -> list[dict[str, Any]]:
-    """Several status samples; fails unless the setpoints are identical (and every velocity is zero)."""
+    """Several status samples; fails unless the setpoints are identical (and every velocity is zero) over ticks
+    that ran: sampled on (up to 2 s) until the loop has ticked, since a resting loop ticks at 10 Hz and a loaded
+    host may hold a snapshot back past the first samples."""
     seen = []
-    for _ in range(samples):
+    deadline = time.monotonic() + 2.0
+    while len(seen) < samples or (seen[-1]["loop"]["ticks"] == seen[0]["loop"]["ticks"]
+                                  and time.monotonic() < deadline):
         seen.append(await status(client))
         await asyncio.sleep(spacing_s)
     first = setpoints(seen[0])

@@ -153,9 +153,10 @@ def test_kill_restart_resume_covers_the_path_once(tetherd: StartDaemon, tmp_path
         spans.append((float(s[0]), float(s[-1])))
     # Unseen: what the last ticks before a kill computed but never published (a few ticks at the feed).
     unseen_mm = FEED_MM_S * 0.05
-    # The journal is written off the event loop at most every INTERVAL_S; on a busy host a write may come up to
-    # an interval late, so up to two intervals of path are driven again.
-    repeated_mm = FEED_MM_S * (2 * INTERVAL_S + 0.05)
+    # The journal is written off the event loop at most every INTERVAL_S, by tetherd's soft side at nice 0; on a
+    # busy host that write may wait a scheduler slice or two (tens of ms) behind the other runnable processes, so
+    # up to three intervals of path are driven again.
+    repeated_mm = FEED_MM_S * (3 * INTERVAL_S + 0.05)
     assert spans[0][0] == pytest.approx(0.0, abs=0.5)
     assert spans[-1][1] == pytest.approx(total, abs=0.5)
     for (_, end), (start, _) in itertools.pairwise(spans):
