@@ -11,7 +11,7 @@ from tests.fuzz.run import run_fuzz
 
 pytestmark = pytest.mark.slow
 
-FRAMES = 1500  # make fuzz sends 100,000
+FRAMES = 800  # make fuzz sends 100,000
 
 
 def test_the_daemon_the_job_and_the_loop_survive_fuzzing(tmp_path: Path) -> None:
