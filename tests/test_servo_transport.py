@@ -181,8 +181,17 @@ def test_feedback_velocity_follows_a_ramp(protocol: str, tmp_path: Path) -> None
     async def body() -> None:
         async with rig(protocol, tmp_path / "tty") as (_sim, transport):
             await drive(transport, lambda t: np.full(12, -0.3), 0.3)  # there first, then 1 rad/s (inside 5.2)
-            await drive(transport, lambda t: np.full(12, -0.3 + 1.0 * t), 0.5)
-            position, velocity = transport.feedback()
+            readings: list[np.ndarray] = []
+
+            def read() -> bool:
+                readings.append(transport.feedback()[1].copy())
+                return False
+
+            await drive(transport, lambda t: np.full(12, -0.3 + 1.0 * t), 0.5, until=read)
+            position, _ = transport.feedback()
+            # The median over the ramp's last 0.1 s of ticks: a stall of this process (the simulated servos run in
+            # it) bunches a few writes, and the servo measures the bunch, not the ramp.
+            velocity = np.median(readings[-25:], axis=0)
             assert velocity == pytest.approx(np.ones(12), abs=0.25)
             assert position == pytest.approx(np.full(12, 0.2), abs=0.1)
 
