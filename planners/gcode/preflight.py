@@ -180,7 +180,12 @@ class Preflight:
             with np.errstate(invalid="ignore", divide="ignore"):
                 unit = np.where(seg.length[:, None] > 0, seg.delta / seg.length[:, None], 0.0)[:, :3]
             reach = self.geometry.reach
-            needed = self._may_raise_peak(seg, profile, unit)
+            needed = np.flatnonzero(self._may_raise_peak(seg, profile, unit))
+            # Segment i holds the samples from t0[i] up to t0[i + 1] (the first and the last segment also those
+            # before and after the chunk): where searchsorted puts a sample, found from the few needed segments.
+            opens = profile.t0[needed]
+            closes = np.where(needed + 1 < len(seg), profile.t0[np.minimum(needed + 1, len(seg) - 1)], np.inf)
+            opens[needed == 0] = -np.inf
         # In blocks that fit the cache: the temporaries are (block, cables) arrays (small enough that BLAS
         # runs them on one thread). The samples lie on the
         # segments, whose exact shortest and longest lengths _cable_ranges has: here only the cable speeds,
@@ -197,11 +202,13 @@ class Preflight:
             times = times[times < stop]
             self._next_sample = float(times[-1]) + self.dt
             local = times - self._t
-            index = np.clip(np.searchsorted(profile.t0, local, side="right") - 1, 0, len(seg) - 1)
-            kept = needed[index]
-            if not kept.any():
+            first = np.searchsorted(local, opens, side="left")
+            counts = np.searchsorted(local, closes, side="left") - first
+            total = int(counts.sum())
+            if not total:
                 continue
-            index, local = index[kept], local[kept]
+            index = np.repeat(needed, counts)
+            local = local[np.arange(total) + np.repeat(first - (np.cumsum(counts) - counts), counts)]
             s, v, _ = distance_at(profile, index, local - profile.t0[index])
             direction = unit[index]
             points = seg.start[index, :3] + direction * s[:, None]
