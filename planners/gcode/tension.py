@@ -123,17 +123,49 @@ class TensionCheck:
         if len(points) == 0:
             return np.empty(0, dtype=int)
         low, high = self.limits.min_n, self.limits.max_n
+        middle = (low + high) / 2.0
+        t = self._forces_only(points, middle) if not self._moments else self._with_moments(points, middle)
+        # Singular geometry (all cables in one plane) gives NaN or infinity: the exact test decides.
+        suspect = np.flatnonzero(~np.all((t >= low - 1e-9) & (t <= high + 1e-9), axis=1))
+        return np.array([i for i in suspect if not self.solve(points[i]).feasible], dtype=int)
+
+    def _with_moments(self, points: FloatArray, middle: float) -> FloatArray:
+        """(k, n) tensions closest to ``middle``: t = m + A^T (A A^T)^-1 (b - A m), batched."""
         a = self.matrices(points)
-        n = a.shape[2]
-        middle = np.full(n, (low + high) / 2.0)
-        # Closest solution to the middle: t = m + A^T (A A^T)^-1 (b - A m), batched. Singular geometry (all
-        # cables in one plane) falls through to the exact test.
         gram = a @ np.transpose(a, (0, 2, 1))
-        miss = self._wrench[None, :] - a @ middle
+        miss = self._wrench[None, :] - a @ np.full(a.shape[2], middle)
         try:
             y = np.linalg.solve(gram, miss[:, :, None])[:, :, 0]
-            t = middle + np.einsum("kri,kr->ki", a, y)
-            suspect = np.flatnonzero(~np.all((t >= low - 1e-9) & (t <= high + 1e-9), axis=1))
         except np.linalg.LinAlgError:
-            suspect = np.arange(len(points))
-        return np.array([i for i in suspect if not self.solve(points[i]).feasible], dtype=int)
+            return np.full((len(points), a.shape[2]), np.nan)
+        tensions: FloatArray = middle + np.einsum("kri,kr->ki", a, y)
+        return tensions
+
+    def _forces_only(self, points: FloatArray, middle: float) -> FloatArray:
+        """As ``_with_moments`` for point attachment: A's rows are the x, y, z of the cables' unit vectors, so
+        A A^T is a symmetric 3x3 per point, solved by its adjugate, all on (k, n) arrays (a batched LAPACK solve
+        and a norm along an axis of 3 cost several times more for 3x3)."""
+        reach = self.geometry.reach
+        ux, uy, uz = (reach[None, :, axis] - points[:, axis, None] for axis in range(3))
+        inverse = 1.0 / np.sqrt(ux * ux + uy * uy + uz * uz)
+        ux *= inverse
+        uy *= inverse
+        uz *= inverse
+
+        def total(values: FloatArray) -> FloatArray:
+            summed: FloatArray = np.einsum("ki->k", values)  # einsum: numpy's reductions along short rows are slow
+            return summed
+
+        xx, yy, zz, xy, xz, yz = (total(a * b) for a, b in ((ux, ux), (uy, uy), (uz, uz), (ux, uy), (ux, uz),
+                                                              (uy, uz)))
+        wrench = self._wrench
+        bx, by, bz = (wrench[r] - middle * total(u) for r, u in enumerate((ux, uy, uz)))
+        cxx, cyy, czz = yy * zz - yz * yz, xx * zz - xz * xz, xx * yy - xy * xy
+        cxy, cxz, cyz = xz * yz - xy * zz, xy * yz - xz * yy, xy * xz - xx * yz
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = 1.0 / (xx * cxx + xy * cxy + xz * cxz)
+            y0 = (cxx * bx + cxy * by + cxz * bz) * scale
+            y1 = (cxy * bx + cyy * by + cyz * bz) * scale
+            y2 = (cxz * bx + cyz * by + czz * bz) * scale
+        tensions: FloatArray = middle + ux * y0[:, None] + uy * y1[:, None] + uz * y2[:, None]
+        return tensions
