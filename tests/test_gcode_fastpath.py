@@ -85,6 +85,7 @@ def _checksummed(text: str) -> str:
 
 OTHERS = ["G90", "G91", "M82", "M83", "G20", "G21", "G92 E0", "G92 X1 Y2", "G92", "M220 S50", "M220 S100",
           "M221 S90", "M221 S100", "M204 P800", "M204 P1250 T2500", "M204 S500", "M203 X100", "M201 X1000 Y1000",
+          "M204 P800", "M204 P1000", "M204 S0", "M204 P99999", "M204 P", "M204 P99999 T0", "M201 X-5",
           "M73 P10", "M73 P20 R5", "M400", "G4 P10", "G4 S0", "M106 S255", "M104 S200", "M117 hello world", "T0",
           "G28", "G28 Z", "G2 X10 Y0 I5 J0", "G3 X0 Y0 R5", "G2 X1 Y1 I-1 J0 E1", "M808 L2", "M808", "; comment",
           "", "   ", "(only a comment)", ";TYPE:Perimeter", "G1 X1 (inline) Y2", "GET_POSITION",
@@ -144,9 +145,35 @@ def _error(exc: GcodeError | None) -> tuple[int, int, str, str] | None:
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(program(), st.lists(st.integers(0, 100), max_size=4), st.sampled_from(["stop", "skip"]),
-       st.sampled_from(["warn", "error"]), st.integers(1, 9))
+       st.sampled_from(["warn", "error"]), st.one_of(st.integers(1, 9), st.just(4096)))
 def test_fast_and_exact_paths_give_the_same_batches(text: str, cuts: list[int], on_error: str, unsupported: str,
                                                    batch: int) -> None:
+    _same_on_both_paths(text, cuts, on_error, unsupported, batch)
+
+
+#: What a slicer writes between its moves, a limits line most often (the fast path carries those as a column of
+#: modal numbers), now and then one that is wrong or clamped.
+BETWEEN = ["M204 P800", "M204 P1000", "M204 P1000", "M204 S1250", "M204 P1250 T2500", "M204 R900", "M203 X200",
+           "M201 X2000 Y2000", "M204 S0", "M204 P", "M204 P99999", "M204 P99999 T0", "M201 Z-1", "M73 P10 R3",
+           "M106 S128", ";TYPE:Perimeter", "G92 E0", "M400", "M204 S1250 ; acceleration"]
+
+
+@st.composite
+def sliced(draw: st.DrawFn) -> str:
+    lines = draw(st.lists(st.one_of(plain_move(), plain_move(), st.sampled_from(BETWEEN)), max_size=80))
+    return "\n".join(lines)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(sliced(), st.lists(st.integers(0, 100), max_size=3), st.sampled_from(["stop", "skip"]),
+       st.sampled_from([3, 40, 4096]))
+def test_limits_between_moves_give_the_same_batches(text: str, cuts: list[int], on_error: str, batch: int) -> None:
+    """Slicer-like programs, the M204s among the moves: the modal number of every segment, the modal states of
+    every batch, the notes and errors in order, as the exact path gives them."""
+    _same_on_both_paths(text, cuts, on_error, "warn", batch)
+
+
+def _same_on_both_paths(text: str, cuts: list[int], on_error: str, unsupported: str, batch: int) -> None:
     logging.disable(logging.WARNING)
     data = text.encode()
     opts = options(on_error=on_error, unsupported=unsupported)

@@ -15,6 +15,7 @@ the exact path line by line instead.
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -25,12 +26,25 @@ from tether.planners.gcode.interpreter import HANDLED, MAX_MM, MIN_FEED_MM_S, Ba
 from tether.planners.gcode.lexer import Command, GcodeError, parse_line
 
 #: Commands after which the frame or the position is not what the stretch before them computed.
+#: The limits commands: they change the modal state alone, nothing the moves' end points are computed from.
+LIMITS = frozenset({b"M201", b"M203", b"M204"})
 BREAKING = frozenset({b"G0", b"G1", b"G2", b"G3", b"G28", b"G92", b"G90", b"G91", b"G20", b"G21", b"M82", b"M83",
                       b"M220", b"M221", b"M808"})
 
 
+#: Lines other than plain moves kept parsed, by their text (a slicer repeats a few hundred: M204 P1000, G92 E0).
+PARSED_LINES = 4096
+_UNSEEN: Command = (b"", {})
+
+
 class BlockInterpreter(Interpreter):
     """An Interpreter that also reads whole blocks of lines (``lexer.read_blocks``), the same to the last bit."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # A line's command depends on its text alone (its number only names it in an error, and errors are not
+        # kept); nothing changes a command's words once parsed.
+        self._parsed: dict[bytes, Command] = {}
 
     def run_blocks(self, blocks: Iterable[tuple[int, int, bytes]], reread: Reread | None = None) -> Iterator[Batch]:
         """Batches from blocks of lines, as ``run`` gives them from the lines; ``reread`` gives blocks."""
@@ -41,12 +55,19 @@ class BlockInterpreter(Interpreter):
         start, end = lexed.start, lexed.end
         first = 0  # the block's line where the present stretch starts
         neutral: list[tuple[int, Command]] = []
+        parsed = self._parsed
         for i in np.flatnonzero(lexed.kind == OTHER).tolist():
             text = block[start[i]:end[i]]
-            try:
-                command = parse_line(text, number + i)
-            except GcodeError:
-                command = (b"", {})  # read again by the exact path, which reports it
+            command = parsed.get(text, _UNSEEN)
+            if command is _UNSEEN:
+                try:
+                    command = parse_line(text, number + i)
+                except GcodeError:
+                    command = (b"", {})  # read again by the exact path, which reports it
+                else:
+                    if len(parsed) >= PARSED_LINES:
+                        parsed.clear()
+                    parsed[text] = command
             if command is None:
                 continue
             if command[0] and command[0] not in BREAKING:
@@ -93,22 +114,44 @@ class BlockInterpreter(Interpreter):
                      extruded.tolist(), strict=True)
         moves0, commands0 = self.stats.moves, self.command_count
         done_rows = done_segments = 0
+        # A limits line (M204 and the like) only changes the modal state the segments after it are made under:
+        # while the whole stretch fits in the batch (no batch is cut inside it) that is a column of modal numbers,
+        # not a cut. Changes: how many segments come before each, and the modal number after it.
+        column = self._count + len(seg_end) < self.batch_segments
+        changes = [(0, self.modal_id)]
         for (i, command), (cut, segments, position, feed, path_mm, extruded_mm) in zip([*neutral, (hi, None)], states,
                                                                                       strict=True):
+            failed: GcodeError | None = None
+            if column and command is not None and command[0] in LIMITS:
+                before_id = self.modal_id
+                self.last_line = number + i
+                try:
+                    self._execute(command[0], command[1], number + i, offset + int(start[i]),
+                                  block[start[i]:lexed.end[i]])
+                except GcodeError as exc:
+                    failed = exc
+                else:
+                    if self.modal_id != before_id:
+                        changes.append((segments, self.modal_id))
+                    continue
             quiet = command is not None and command[0] not in HANDLED and self.options.unsupported != "error"
             if cut > done_rows and not quiet:
                 # The moves before this line are done before it runs (it may flush a batch, change the modal
                 # state the segments are made under, or stop the reading).
                 part = slice(done_segments, segments)
                 self.command_count = commands0 + segments
-                self._extend(seg_end[part], seg_feed[part], seg_line[part], seg_offset[part], seg_command[part])
+                self._extend(seg_end[part], seg_feed[part], seg_line[part], seg_offset[part], seg_command[part],
+                             _modal_column(changes, done_segments, segments) if len(changes) > 1 else None)
                 self.position = position
                 self.feed_mm_s = feed
                 self.stats.moves = moves0 + segments
                 self.stats.path_length_mm = path_mm
                 self.stats.extrude_length_mm = extruded_mm
                 done_rows, done_segments = cut, segments
-            if command is not None:
+                changes = changes[-1:]
+            if failed is not None:
+                self._failed(failed)
+            elif command is not None:
                 self._read_line(number + i, offset + int(start[i]), block[start[i]:lexed.end[i]], command)
         self.last_line = number + hi - 1
 
@@ -142,6 +185,16 @@ class BlockInterpreter(Interpreter):
         d = delta[moving]
         lengths = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
         return ends, feeds, moving, lengths, (d[:, 3] > 0.0) & (lengths > 0.0)
+
+
+def _modal_column(changes: list[tuple[int, int]], lo: int, hi: int) -> FloatArray:
+    """The modal numbers of the stretch's segments ``lo`` to ``hi``: each the number after the last change with
+    at most that many segments before it (the first of ``changes`` is the one in force at ``lo``)."""
+    cuts = np.array([c for c, _ in changes])
+    ids = np.array([m for _, m in changes], dtype=float)
+    index = np.searchsorted(cuts, np.arange(lo, hi), side="right") - 1
+    column: FloatArray = ids[index]
+    return column
 
 
 def _carried(values: FloatArray, given: npt.NDArray[np.bool_], initial: float) -> FloatArray:

@@ -57,6 +57,9 @@ HANDLED = frozenset({b"G0", b"G1", b"G2", b"G3", b"G4", b"G20", b"G21", b"G28", 
 Reread = Callable[[int, int], Iterable[tuple[int, int, bytes]]]
 
 
+#: What the hot path reads of a modal state: unit scale, absolute, E relative, flow, machine position of logical
+#: zero (x, y, z, e), feed factor.
+Frame = tuple[float, bool, bool, float, list[float], float]
 #: Segments as arrays: end (n, 4), feed, line, offset, command, modal number.
 Piece = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
 
@@ -160,6 +163,7 @@ class Interpreter:
         self.batch_segments = batch_segments
         self.modal = Modal(limits=options.limits)
         self.modal_id = 0
+        self._frames: dict[int, tuple[Modal, Frame]] = {}
         self._set_frame(modal or self.modal)
         self.feed_mm_s = options.default_feed_mm_s if feed_mm_s is None else feed_mm_s
         self.position: list[float] = [float(v) for v in position]
@@ -168,6 +172,9 @@ class Interpreter:
         self.last_line = 0
         self._warned: set[str] = set()
         self._limit_states: dict[tuple[Modal, bytes, tuple[tuple[bytes, float], ...]], Modal] = {}
+        # The same, by the identity of the state (kept beside it): hashing a Modal costs more than the rest of
+        # an M204 that a slicer alternates with another.
+        self._recent_limits: dict[tuple[int, bytes, tuple[tuple[bytes, float], ...]], tuple[Modal, Modal]] = {}
         self._reread: Reread | None = None
         self._jump: tuple[int, int] | None = None  # where an M808 sends the reading next
         self._reset()
@@ -178,11 +185,18 @@ class Interpreter:
         if modal.limits is None:
             modal = replace(modal, limits=self.options.limits)
         self.modal = modal
+        known = self._frames.get(id(modal))
+        if known is not None and known[0] is modal:  # a state seen before (slicers alternate a few)
+            self._frame = known[1]
+            return
         # The hot path reads these: unit scale, modes, flow, and the machine position of logical zero per axis.
         origin = (*self.options.origin_mm, 0.0)
         self._frame = (MM_PER_INCH if modal.inches else 1.0, modal.absolute, modal.e_relative,
                        modal.flow_percent / 100.0, [o + g for o, g in zip(modal.offset, origin, strict=True)],
                        modal.feed_percent / 100.0)
+        if len(self._frames) >= LIMIT_STATES:
+            self._frames.clear()
+        self._frames[id(modal)] = (modal, self._frame)
 
     def _reset(self) -> None:
         self._start = np.array(self.position)
@@ -231,15 +245,16 @@ class Interpreter:
             self._pending.append(self._flush())
 
     def _extend(self, end: FloatArray, feed: FloatArray, line: FloatArray, offset: FloatArray,
-                command: FloatArray) -> None:
-        """Segments as arrays, all under the modal state in force, split into batches as ``_segment`` would."""
+                command: FloatArray, modal_id: FloatArray | None = None) -> None:
+        """Segments as arrays, under the modal state in force (or the given ``modal_id`` column), split into
+        batches as ``_segment`` would."""
         self._lists_to_piece()
         done, total = 0, len(end)
         while done < total:
             take = min(self.batch_segments - self._count, total - done)
             part = slice(done, done + take)
             self._pieces.append((end[part], feed[part], line[part], offset[part], command[part],
-                                 np.full(take, float(self.modal_id))))
+                                 np.full(take, float(self.modal_id)) if modal_id is None else modal_id[part]))
             self._count += take
             done += take
             if self._count >= self.batch_segments:
@@ -250,7 +265,7 @@ class Interpreter:
 
     def _set_modal(self, modal: Modal) -> None:
         """A modal change (other than the feed, carried per segment) gets the next modal number."""
-        if modal != self.modal:
+        if modal is not self.modal and modal != self.modal:
             self._set_frame(modal)
             self.modal_id += 1
             self._modals[self.modal_id] = self.modal
@@ -292,10 +307,14 @@ class Interpreter:
             if command is not None:
                 self._execute(command[0], command[1], number, offset, text)
         except GcodeError as exc:
-            if self.options.on_error == "stop":
-                self._pending.append(self._flush())
-                raise
-            self.stats.errors.append(exc)
+            self._failed(exc)
+
+    def _failed(self, exc: GcodeError) -> None:
+        """A line's error: with ``on_error`` stop, raised once everything before it is flushed; else counted."""
+        if self.options.on_error == "stop":
+            self._pending.append(self._flush())
+            raise exc
+        self.stats.errors.append(exc)
 
     def _drain(self) -> Iterator[Batch]:
         pending, self._pending = self._pending, []
@@ -496,17 +515,28 @@ class Interpreter:
         values above the machine's configured maxima are clamped, with a note. Slicers alternate a few of these
         thousands of times (M204 P800, M204 P1000): each new state from a given one is kept, once it needed no
         note."""
-        key = (self.modal, code, tuple(params.items()))
-        known = self._limit_states.get(key)
-        if known is not None:
-            self._set_modal(known)
+        words = tuple(params.items())
+        source = self.modal
+        recent = self._recent_limits.get((id(source), code, words))
+        if recent is not None and recent[0] is source:
+            self._set_modal(recent[1])
             return
-        notes = len(self.stats.notes)
-        self._set_limits(code, params, number, text)
-        if len(self.stats.notes) == notes:
+        key = (source, code, words)
+        known = self._limit_states.get(key)
+        if known is None:
+            notes = len(self.stats.notes)
+            self._set_limits(code, params, number, text)
+            if len(self.stats.notes) != notes:
+                return
+            known = self.modal
             if len(self._limit_states) >= LIMIT_STATES:
                 self._limit_states.clear()
-            self._limit_states[key] = self.modal
+            self._limit_states[key] = known
+        else:
+            self._set_modal(known)
+        if len(self._recent_limits) >= LIMIT_STATES:
+            self._recent_limits.clear()
+        self._recent_limits[(id(source), code, words)] = (source, known)
 
     def _set_limits(self, code: bytes, params: Params, number: int, text: bytes) -> None:
         current = self.modal.limits
