@@ -206,23 +206,49 @@ def test_plain_moves_take_the_fast_path() -> None:
     np.testing.assert_array_equal(lexed.values[4], [-1.5, 2.0, math.nan, math.nan, math.nan])
 
 
-# ----- the real slicer files ------------------------------------------------------------------------------------
+# ----- built segments, as the preflight reads them -----------------------------------------------------------
 
-@pytest.mark.parametrize("name", ["benchy_prusaslicer.gcode", "benchy_arcs.gcode"])
-def test_fast_and_exact_paths_plan_the_slicer_files_alike(name: str) -> None:
-    logging.disable(logging.WARNING)
-    opts = GcodeOptions.model_validate(printer9().planner.options)
-    streams = []
-    for fast in (False, True):
-        with open(GCODE / name, "rb") as f:
-            reader = ProgramReader(f, opts, start_point(opts), fast=fast)
-            segments = [s for s, _ in reader]
-            streams.append((segments, reader.stats, reader.interpreter.last_line))
-    (exact, exact_stats, exact_last), (fast, fast_stats, fast_last) = streams
+def _read(data: bytes, opts: GcodeOptions, fast: bool) -> tuple[list[Any], list[Any], Any, Any, int]:
+    """What a ProgramReader gives: segments and marks per batch, the error that ended it, stats, last line."""
+    reader = ProgramReader(io.BytesIO(data), opts, start_point(opts), fast=fast)
+    segments, marks, error = [], [], None
+    try:
+        for piece, piece_marks in reader:
+            segments.append(piece)
+            marks.append(piece_marks)
+    except GcodeError as exc:
+        error = _error(exc)
+    return segments, marks, error, reader.stats, reader.interpreter.last_line
+
+
+def _same_reading(data: bytes, opts: GcodeOptions) -> None:
+    (exact, exact_marks, exact_error, exact_stats, exact_last), (fast, fast_marks, fast_error, fast_stats, fast_last) \
+        = (_read(data, opts, fast) for fast in (False, True))
     assert len(exact) == len(fast) and exact_last == fast_last
+    assert exact_marks == fast_marks and exact_error == fast_error
     for a, b in zip(exact, fast, strict=True):
         for field in a.__dataclass_fields__:
             assert np.array_equal(getattr(a, field), getattr(b, field)), field
     assert (exact_stats.moves, exact_stats.path_length_mm, exact_stats.extrude_length_mm) == \
         (fast_stats.moves, fast_stats.path_length_mm, fast_stats.extrude_length_mm)
     assert exact_stats.unsupported == fast_stats.unsupported and exact_stats.notes == fast_stats.notes
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(sliced(), st.sampled_from(["M73 P50", "M73 P60 R1", "M73 P70", "G4 P5", "M400", "G1 X1 Y",
+                                                      "M73 P80\nG1 X1 Y"])),
+                max_size=12), st.sampled_from(["stop", "skip"]))
+def test_progress_runs_built_together_give_the_same_segments(parts: list[str], on_error: str) -> None:
+    """The fast reader builds the batches that end in progress marks (M73) together: the same segments, the same
+    marks at the same indices, and the batches before an error that stops the reading still given."""
+    logging.disable(logging.WARNING)
+    opts = GcodeOptions.model_validate({**printer9().planner.options, "on_error": on_error})
+    _same_reading("\n".join(parts).encode(), opts)
+
+
+# ----- the real slicer files ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["benchy_prusaslicer.gcode", "benchy_arcs.gcode"])
+def test_fast_and_exact_paths_plan_the_slicer_files_alike(name: str) -> None:
+    logging.disable(logging.WARNING)
+    _same_reading((GCODE / name).read_bytes(), GcodeOptions.model_validate(printer9().planner.options))

@@ -13,8 +13,8 @@ import numpy as np
 
 from tether.planners.base import FloatArray
 from tether.planners.gcode.fastpath import BlockInterpreter
-from tether.planners.gcode.interpreter import BATCH_SEGMENTS, Modal, ProgramStats
-from tether.planners.gcode.lexer import read_blocks, read_lines
+from tether.planners.gcode.interpreter import BATCH_SEGMENTS, Batch, Modal, ProgramStats
+from tether.planners.gcode.lexer import GcodeError, read_blocks, read_lines
 from tether.planners.gcode.motion import Profile, Segments, plan
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.gcode.path import Mark, SegmentBuilder
@@ -34,7 +34,8 @@ class ResumePoint:
 
 class ProgramReader:
     """Reads one program from a start point; ``stats`` fill in as it goes. With ``fast``, whole blocks of lines at
-    a time (``fastpath``: the same segments, faster, but a block takes milliseconds: not between two ticks)."""
+    a time (``fastpath``), and the batches between progress marks built together: the same segments and marks,
+    faster, but a block takes milliseconds (not between two ticks)."""
 
     def __init__(self, stream: BinaryIO, options: GcodeOptions, start: ResumePoint,
                  batch_segments: int = BATCH_SEGMENTS, keep_modals: bool = False, fast: bool = False) -> None:
@@ -56,8 +57,53 @@ class ProgramReader:
         run = self.interpreter.run_blocks if self._fast else self.interpreter.run
         lines = read(self._stream, offset=self._start.offset, number=self._start.line,
                      max_line_bytes=self.options.max_line_bytes)
-        for batch in run(lines, reread):
-            yield self.builder.build(batch)
+        batches = run(lines, reread)
+        if not self._fast:
+            for batch in batches:
+                yield self.builder.build(batch)
+            return
+        # Slicers write a progress mark (M73) every few hundred moves, each ending a batch, and a build costs its
+        # numpy calls whatever its size: runs of those batches are built as one, then handed out as they came.
+        held: list[Batch] = []
+        try:
+            for batch in batches:
+                if batch.event is not None and batch.event.kind == "progress":
+                    held.append(batch)
+                    if sum(len(b) for b in held) < self.interpreter.batch_segments:
+                        continue
+                yield from self._build_together(held)
+                held = []
+                if batch.event is None or batch.event.kind != "progress":
+                    yield self.builder.build(batch)
+        except GcodeError:  # what came before the error is still checked
+            yield from self._build_together(held)
+            raise
+        yield from self._build_together(held)
+
+    def _build_together(self, held: list[Batch]) -> Iterator[tuple[Segments, list[Mark]]]:
+        """The batches ``held`` (each ending in a progress mark), built as one: the same segments and marks as
+        built one by one (every column is computed row by row, and the junction between two batches is planned
+        like any other)."""
+        if len(held) <= 1:
+            yield from (self.builder.build(batch) for batch in held)
+            return
+        first = self.builder.count
+        sizes = np.cumsum([len(b) for b in held])
+        modals = {number: modal for b in held for number, modal in b.modals.items()}
+
+        def joined(name: str) -> FloatArray:
+            column: FloatArray = np.concatenate([getattr(b, name) for b in held])
+            return column
+
+        merged = Batch(modals, joined("modal_id"), held[0].start, joined("end"), joined("feed_mm_s"), joined("line"),
+                       joined("offset"), joined("command"))
+        segments, _ = self.builder.build(merged)
+        done = 0
+        for batch, size in zip(held, sizes.tolist(), strict=True):
+            event = batch.event
+            assert event is not None
+            yield segments.take(slice(done, size)), [Mark(first + size, event.kind, event.value, event.line)]
+            done = size
 
     def _reread(self, offset: int, number: int) -> Iterator[tuple[int, int, bytes]]:
         return read_lines(self._stream, offset=offset, number=number, max_line_bytes=self.options.max_line_bytes)
