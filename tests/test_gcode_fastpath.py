@@ -161,7 +161,8 @@ BETWEEN = ["M204 P800", "M204 P1000", "M204 P1000", "M204 S1250", "M204 P1250 T2
 @st.composite
 def sliced(draw: st.DrawFn) -> str:
     lines = draw(st.lists(st.one_of(plain_move(), plain_move(), st.sampled_from(BETWEEN)), max_size=80))
-    return "\n".join(lines)
+    mode = draw(st.sampled_from(["M83", "M83", "M82", "G91"]))  # E relative as slicers write it: G92 E0 is no cut
+    return "\n".join([mode, *lines])
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -5,11 +5,12 @@ the frame (units, absolute/relative, G92, flow, feed percent, loops) or the posi
 block lexer left to the exact path), the frame is fixed, so the end points of all the plain moves of that
 stretch are computed in one go: an absolute coordinate is the last one given (carried forward), a relative one a
 cumulative sum from the position, the feed the last F given. The lines between that change nothing of that
-(M204 and the other limits, events such as M73 or M400, unsupported commands) run through the exact path in
-their place among the moves. Each floating-point operation is the one the exact path does, in the same order,
-so both give the same segments to the last bit (``tests/test_gcode_fastpath.py`` holds them to it); a stretch
-with anything the exact path would refuse or warn about (a bad feed, a coordinate out of range) is run through
-the exact path line by line instead.
+(M204 and the other limits, events such as M73 or M400, unsupported commands, a G92 of E alone while E is
+relative) run through the exact path in their place among the moves; the limits lines do not even cut the
+stretch while the batch has room: the modal number of each segment is then a column. Each floating-point
+operation is the one the exact path does, in the same order, so both give the same segments to the last bit
+(``tests/test_gcode_fastpath.py`` holds them to it); a stretch with anything the exact path would refuse or
+warn about (a bad feed, a coordinate out of range) is run through the exact path line by line instead.
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ class BlockInterpreter(Interpreter):
                     parsed[text] = command
             if command is None:
                 continue
-            if command[0] and command[0] not in BREAKING:
+            if command[0] and (command[0] not in BREAKING or self._sets_e_alone(command)):
                 neutral.append((i, command))
                 continue
             self._stretch(lexed, block, number, offset, first, i, neutral)
@@ -115,14 +116,15 @@ class BlockInterpreter(Interpreter):
         moves0, commands0 = self.stats.moves, self.command_count
         done_rows = done_segments = 0
         # A limits line (M204 and the like) only changes the modal state the segments after it are made under:
-        # while the whole stretch fits in the batch (no batch is cut inside it) that is a column of modal numbers,
-        # not a cut. Changes: how many segments come before each, and the modal number after it.
-        column = self._count + len(seg_end) < self.batch_segments
+        # while the segments before it still fit in the batch (it runs before the batch is full, as on the exact
+        # path) that is a column of modal numbers, not a cut. Changes: how many segments come before each, and
+        # the modal number after it.
         changes = [(0, self.modal_id)]
         for (i, command), (cut, segments, position, feed, path_mm, extruded_mm) in zip([*neutral, (hi, None)], states,
                                                                                       strict=True):
             failed: GcodeError | None = None
-            if column and command is not None and command[0] in LIMITS:
+            if (command is not None and command[0] in LIMITS
+                    and self._count + segments - done_segments < self.batch_segments):
                 before_id = self.modal_id
                 self.last_line = number + i
                 try:
@@ -153,7 +155,17 @@ class BlockInterpreter(Interpreter):
                 self._failed(failed)
             elif command is not None:
                 self._read_line(number + i, offset + int(start[i]), block[start[i]:lexed.end[i]], command)
+                if not quiet:  # done: the modal state after it (a G92 E0 is a new one) for the segments after it
+                    changes = [(done_segments, self.modal_id)]
         self.last_line = number + hi - 1
+
+    def _sets_e_alone(self, command: Command) -> bool:
+        """A G92 of E alone while E is relative (``G92 E0`` after each layer, as slicers write it): its new offset
+        changes nothing the moves around it are computed from, so it does not end the stretch."""
+        assert command is not None
+        code, params = command
+        return code == b"G92" and len(params) == 1 and b"E" in params and (self.modal.e_relative
+                                                                          or not self.modal.absolute)
 
     def _moves(self, words: FloatArray) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_], FloatArray,
                                                 npt.NDArray[np.bool_]] | None:
