@@ -18,7 +18,7 @@ from tests.machine_util import printer9
 from tests.shared import GCODE
 from tether.planners.gcode.fastpath import BlockInterpreter
 from tether.planners.gcode.interpreter import Batch, InterpreterOptions, Limits
-from tether.planners.gcode.lexer import GcodeError, read_blocks, read_lines
+from tether.planners.gcode.lexer import GcodeError, parse_line, read_blocks, read_lines
 from tether.planners.gcode.options import GcodeOptions
 from tether.planners.gcode.stream import ProgramReader, start_point
 
@@ -205,6 +205,29 @@ def test_plain_moves_take_the_fast_path() -> None:
     assert lexed.kind.tolist() == [MOVE, MOVE, MOVE, 0, MOVE]
     np.testing.assert_array_equal(lexed.values[0], [65.079, 84.259, math.nan, 0.0046, math.nan])
     np.testing.assert_array_equal(lexed.values[4], [-1.5, 2.0, math.nan, math.nan, math.nan])
+
+
+def _lexed_as_exact(lines: list[str]) -> int:
+    """Every line the block lexer takes for a plain move has the words the exact lexer reads, to the bit (the
+    sign of a zero too); returns how many lines it took."""
+    from tether.planners.gcode.fastlex import MOVE, WORDS, lex_block
+
+    lexed = lex_block("\n".join(lines).encode())
+    moves = np.flatnonzero(lexed.kind == MOVE).tolist()
+    for i in moves:
+        command = parse_line(lines[i].encode(), i + 1)
+        assert command is not None and command[0] in (b"G0", b"G1")
+        expected = [command[1].get(bytes([letter]), math.nan) for letter in WORDS]
+        got = lexed.values[i].tolist()
+        assert np.array_equal(got, expected, equal_nan=True), lines[i]
+        assert np.array_equal(np.signbit(got), np.signbit(expected)), lines[i]
+    return len(moves)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(move(), plain_move()), min_size=1, max_size=40))
+def test_fast_lexer_reads_moves_as_the_exact_lexer(lines: list[str]) -> None:
+    _lexed_as_exact(lines)
 
 
 # ----- built segments, as the preflight reads them -----------------------------------------------------------

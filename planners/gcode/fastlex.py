@@ -25,9 +25,22 @@ MAX_DIGITS = 15
 
 #: The widest number read here (sign, digits and dot); a wider one takes the exact path.
 WIDTH = 10
-#: The place of each column of a right-aligned number: 10 ** (WIDTH - 1 - column).
-_PLACES = 10.0 ** np.arange(WIDTH - 1, -1, -1)
 _POW10 = 10.0 ** np.arange(WIDTH + 1)
+#: Which columns of a window hold a right-aligned number of each length (0 to WIDTH).
+_INSIDE = np.arange(WIDTH)[None, :] >= (WIDTH - np.arange(WIDTH + 1))[:, None]
+
+
+def _places() -> FloatArray:
+    """The place of each column's digit in the mantissa (the number's digits as one integer), by the column of the
+    dot (row WIDTH: no dot): 10 ** (WIDTH - 1 - column) after the dot, one place less before it, 0 at the dot."""
+    places = np.tile(10.0 ** np.arange(WIDTH - 1, -1, -1), (WIDTH + 1, 1))
+    for dot in range(WIDTH):
+        places[dot, :dot] /= 10.0
+        places[dot, dot] = 0.0
+    return places
+
+
+_PLACES = _places()
 #: A word's letter to its column in ``FastLines.values``.
 _COLUMN = np.zeros(256, dtype=np.intp)
 for _i, _letter in enumerate(WORDS):
@@ -112,7 +125,7 @@ def lex_block(block: bytes) -> FastLines:
     length = np.argmin(_numbers(windows[letters + 1]), axis=1)  # a full window (too wide) reads as 0: refused
     # Right-aligned: column c of a number holds the digit of place 10 ** (WIDTH - 1 - c), but for the dot.
     digits = windows[letters + 1 + length - WIDTH, :WIDTH] - np.uint8(_ZERO)
-    inside = np.arange(WIDTH)[None, :] >= (WIDTH - length)[:, None]
+    inside = np.take(_INSIDE, length, axis=0)  # take: several times faster than comparing or indexing
     is_digit = (digits <= 9) & inside
     is_dot = (digits == np.uint8((_DOT - _ZERO) % 256)) & inside
     signs = ((digits == np.uint8((_MINUS - _ZERO) % 256)) | (digits == np.uint8((_PLUS - _ZERO) % 256))) & inside
@@ -124,15 +137,12 @@ def lex_block(block: bytes) -> FastLines:
     seen = np.bincount(line * len(WORDS) + column, minlength=len(start) * len(WORDS))
     move &= ~np.any(seen.reshape(-1, len(WORDS)) > 1, axis=1)
     move[line[~good]] = False
-    # The digits at their places, the dot's column counted as one: exact integers below 2**53. The digits
-    # before the dot sit one place too high: mantissa = (T - L) / 10 + L, L the digits after the dot.
-    total = np.einsum("ij,j->i", digits * is_digit, _PLACES)  # einsum: no BLAS threads
+    # The digits at their places: the mantissa, an exact integer below 2**53 whatever the order of the sum.
     dot_column = np.argmax(is_dot, axis=1)
     has_dot = is_dot[rows, dot_column]
-    fraction = np.where(has_dot & good, WIDTH - 1 - dot_column, 0)
-    low = np.fmod(total, _POW10[fraction])
-    mantissa = np.where(has_dot, (total - low) / 10.0 + low, total)
-    value = mantissa / _POW10[fraction]
+    dot_column = np.where(has_dot & good, dot_column, WIDTH)
+    mantissa = np.einsum("ij,ij->i", digits * is_digit, np.take(_PLACES, dot_column, axis=0))  # einsum: no BLAS
+    value = mantissa / _POW10[np.where(dot_column < WIDTH, WIDTH - 1 - dot_column, 0)]
     values[line, column] = np.where(signed & (digits[rows, first] == np.uint8((_MINUS - _ZERO) % 256)), -value, value)
     kind[move] = MOVE
     values[~move] = np.nan
