@@ -230,6 +230,20 @@ def test_fast_lexer_reads_moves_as_the_exact_lexer(lines: list[str]) -> None:
     _lexed_as_exact(lines)
 
 
+@settings(max_examples=50, deadline=None)
+@given(st.text("0123456789", min_size=11, max_size=11))
+def test_fast_lexer_reads_every_layout_of_a_number(digits: str) -> None:
+    """Numbers of every width the block lexer reads and one more, the dot in every place and a sign or none:
+    read as float() reads them, and all those it can read taken (the wider ones left to the exact lexer)."""
+    from tether.planners.gcode.fastlex import WIDTH
+
+    lines = [f"G1 X{sign}{digits[:whole]}{dot}{digits[whole:whole + fraction]}"
+             for sign in ("", "-", "+") for dot in (".", "") for whole in range(WIDTH + 2)
+             for fraction in range(WIDTH + 2 - whole) if whole + fraction]
+    readable = sum(len(line) - len("G1 X") <= WIDTH for line in lines)
+    assert _lexed_as_exact(lines) == readable
+
+
 # ----- built segments, as the preflight reads them -----------------------------------------------------------
 
 def _read(data: bytes, opts: GcodeOptions, fast: bool) -> tuple[list[Any], list[Any], Any, Any, int]:

@@ -83,8 +83,9 @@ def _words(a: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
 
 def lex_block(block: bytes) -> FastLines:
     """Kinds and words of every line of ``block`` (lines joined by newlines)."""
-    # Padded, so that a word's window (below) never runs off the end.
-    a = np.frombuffer(b"\n" * WIDTH + block + b"\n" * (WIDTH + 2), dtype=np.uint8)[WIDTH:]
+    # Padded, so that a word's window (below) never runs off either end: a is the block, padded[WIDTH + i] its a[i].
+    padded = np.frombuffer(b"\n" * WIDTH + block + b"\n" * (WIDTH + 2), dtype=np.uint8)
+    a = padded[WIDTH:]
     size = len(block)
     newlines = np.flatnonzero(a[:size] == 10)
     start = np.concatenate(([0], newlines + 1))
@@ -121,10 +122,11 @@ def lex_block(block: bytes) -> FastLines:
     line = np.searchsorted(start, letters, side="right") - 1
     mine = move[line] & (letters >= body[line]) & (letters < code_end[line])
     letters, line = letters[mine], line[mine]
-    windows = np.lib.stride_tricks.sliding_window_view(a, WIDTH + 1)
-    length = np.argmin(_numbers(windows[letters + 1]), axis=1)  # a full window (too wide) reads as 0: refused
-    # Right-aligned: column c of a number holds the digit of place 10 ** (WIDTH - 1 - c), but for the dot.
-    digits = windows[letters + 1 + length - WIDTH, :WIDTH] - np.uint8(_ZERO)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, WIDTH + 1)  # windows[WIDTH + i] starts at a[i]
+    length = np.argmin(_numbers(windows[WIDTH + letters + 1]), axis=1)  # a full window (too wide) reads 0: refused
+    # Right-aligned, the WIDTH bytes that end with the number's last: column c holds the digit of place
+    # 10 ** (WIDTH - 1 - c), but for the dot.
+    digits = windows[letters + 1 + length, :WIDTH] - np.uint8(_ZERO)
     inside = np.take(_INSIDE, length, axis=0)  # take: several times faster than comparing or indexing
     is_digit = (digits <= 9) & inside
     is_dot = (digits == np.uint8((_DOT - _ZERO) % 256)) & inside
