@@ -122,8 +122,9 @@ def lex_block(block: bytes) -> FastLines:
     line = np.searchsorted(start, letters, side="right") - 1
     mine = move[line] & (letters >= body[line]) & (letters < code_end[line])
     letters, line = letters[mine], line[mine]
+    # A full window (too wide) reads as 0: refused.
+    length = np.argmin(np.lib.stride_tricks.sliding_window_view(number, WIDTH + 1)[letters + 1], axis=1)
     windows = np.lib.stride_tricks.sliding_window_view(padded, WIDTH + 1)  # windows[WIDTH + i] starts at a[i]
-    length = np.argmin(_numbers(windows[WIDTH + letters + 1]), axis=1)  # a full window (too wide) reads 0: refused
     # Right-aligned, the WIDTH bytes that end with the number's last: column c holds the digit of place
     # 10 ** (WIDTH - 1 - c), but for the dot.
     digits = windows[letters + 1 + length, :WIDTH] - np.uint8(_ZERO)
