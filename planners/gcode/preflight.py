@@ -113,14 +113,15 @@ class Preflight:
         ends = seg.start[:, :3] + seg.delta[:, :3]
         lines = seg.line.astype(int)
         inside = self._workspace(ends, lines)
-        self._cable_ranges(seg, lines, inside)
+        start2 = self._squared(seg.start[:, :3])  # the squared cable lengths at the starts, for both checks below
+        self._cable_ranges(seg, lines, inside, start2)
         if self.tension is not None:
             # Points outside the build volume are refused already; the equilibrium is solved for the others.
             for i in inside[self.tension.infeasible(ends[inside])]:
                 self.report.add("tension", int(lines[i]), f"the cables cannot hold the effector at {_xyz(ends[i])} mm "
                                 f"with tensions within [{self.options.tension_min_n:g}, "
                                 f"{self.options.tension_max_n:g}] N")
-        self._sample(seg, profile, lines)
+        self._sample(seg, profile, lines, start2)
         self._lo = np.minimum(self._lo, ends.min(axis=0, initial=np.inf))
         self._hi = np.maximum(self._hi, ends.max(axis=0, initial=-np.inf))
 
@@ -133,14 +134,14 @@ class Preflight:
                             f"{_xyz(lo)}..{_xyz(hi)} mm")
         return np.flatnonzero(~out)
 
-    def _cable_ranges(self, seg: Segments, lines: FloatArray, inside: npt.NDArray[np.intp]) -> None:
+    def _cable_ranges(self, seg: Segments, lines: FloatArray, inside: npt.NDArray[np.intp],
+                      start2: FloatArray) -> None:
         """Exact per segment: the shortest length is at the segment's point nearest the anchor, the longest at
         an end. All in squared lengths, |r - s|² - 2 f (r - s)·d + f² |d|² for reach r, start s, direction d and
         the nearest fraction f (one matrix product per term, for all cables at once)."""
         start, delta = seg.start[:, :3], seg.delta[:, :3]
         reach = self.geometry.reach
         dd = np.einsum("ij,ij->i", delta, delta)
-        start2 = self._squared(start)
         toward = delta @ reach.T - np.einsum("ij,ij->i", start, delta)[:, None]  # (r - s)·d
         with np.errstate(invalid="ignore", divide="ignore"):
             f = np.clip(toward / dd[:, None], 0.0, 1.0)
@@ -166,7 +167,7 @@ class Preflight:
                                - 2.0 * (points @ self.geometry.reach.T) + self._reach2)
         return squared
 
-    def _sample(self, seg: Segments, profile: Profile, lines: FloatArray) -> None:
+    def _sample(self, seg: Segments, profile: Profile, lines: FloatArray, start2: FloatArray) -> None:
         end = self._t + float(profile.t0[-1] + profile.duration[-1]) if len(seg) else self._t
         if end > MAX_DURATION_S >= self._t:
             over = int(np.searchsorted(self._t + profile.t0 + profile.duration, MAX_DURATION_S))
@@ -180,7 +181,7 @@ class Preflight:
             with np.errstate(invalid="ignore", divide="ignore"):
                 unit = np.where(seg.length[:, None] > 0, seg.delta / seg.length[:, None], 0.0)[:, :3]
             reach = self.geometry.reach
-            needed = np.flatnonzero(self._may_raise_peak(seg, profile, unit))
+            needed = np.flatnonzero(self._may_raise_peak(seg, profile, unit, start2))
             # Segment i holds the samples from t0[i] up to t0[i + 1] (the first and the last segment also those
             # before and after the chunk): where searchsorted puts a sample, found from the few needed segments.
             opens = profile.t0[needed]
@@ -219,7 +220,8 @@ class Preflight:
                 self._peak2 = np.maximum(self._peak2, (along * along / self._squared(points)).max(axis=0))
         self._t = end
 
-    def _may_raise_peak(self, seg: Segments, profile: Profile, unit: FloatArray) -> npt.NDArray[np.bool_]:
+    def _may_raise_peak(self, seg: Segments, profile: Profile, unit: FloatArray,
+                        start2: FloatArray) -> npt.NDArray[np.bool_]:
         """The segments on which some cable's speed may exceed the peak found so far. A cable's speed is the path
         speed times |cos| of the angle between path and cable; along a line, |cos| = |a + s| / √((a + s)² + b²)
         (a: the anchor's foot along the line, b its distance from it) grows with |a + s|, so it is largest at an
@@ -227,7 +229,7 @@ class Preflight:
         start = seg.start[:, :3]
         foot = np.einsum("ij,ij->i", start, unit)[:, None] - unit @ self.geometry.reach.T
         far = np.maximum(foot * foot, (foot + seg.length[:, None]) ** 2)
-        side2 = np.maximum(self._squared(start) - foot * foot, 0.0)
+        side2 = np.maximum(start2 - foot * foot, 0.0)
         fastest = np.maximum(np.maximum(profile.v_entry, profile.v_exit), profile.v_peak)
         with np.errstate(invalid="ignore", divide="ignore"):
             bound2 = (fastest * fastest)[:, None] * far / (far + side2)
