@@ -155,13 +155,16 @@ def test_fast_and_exact_paths_give_the_same_batches(text: str, cuts: list[int], 
 #: modal numbers), now and then one that is wrong or clamped.
 BETWEEN = ["M204 P800", "M204 P1000", "M204 P1000", "M204 S1250", "M204 P1250 T2500", "M204 R900", "M203 X200",
            "M201 X2000 Y2000", "M204 S0", "M204 P", "M204 P99999", "M204 P99999 T0", "M201 Z-1", "M73 P10 R3",
-           "M106 S128", ";TYPE:Perimeter", "G92 E0", "M400", "M204 S1250 ; acceleration"]
+           "M106 S128", ";TYPE:Perimeter", "G92 E0", "G92 E-2.5", "G92 E", "M400",
+           "M204 S1250 ; acceleration"]
 
 
 @st.composite
 def sliced(draw: st.DrawFn) -> str:
-    lines = draw(st.lists(st.one_of(plain_move(), plain_move(), st.sampled_from(BETWEEN)), max_size=80))
-    mode = draw(st.sampled_from(["M83", "M83", "M82", "G91"]))  # E relative as slicers write it: G92 E0 is no cut
+    # G92 E0 as slicers write it after each layer: no cut while E is relative (M83, G91), a cut while absolute.
+    lines = draw(st.lists(st.one_of(plain_move(), plain_move(), st.sampled_from(BETWEEN),
+                                    st.sampled_from(["G92 E0", "G92 E1.5"])), max_size=80))
+    mode = draw(st.sampled_from(["M83", "M83", "M82", "G91"]))
     return "\n".join([mode, *lines])
 
 
