@@ -8,6 +8,7 @@ job or the JobError's message, line and data.
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import socket
 import sys
@@ -122,6 +123,9 @@ async def _serve(sock: socket.socket) -> None:
             return
         if isinstance(message, str):  # a planner kind: its modules are imported now, before a load waits for them
             planner_class(message).warm()
+            # The imports' objects live as long as the worker: out of the collector's generations, a full
+            # collection during a preflight walks only what that preflight made (it cost one in four 38 ms).
+            gc.freeze()
             continue
         settings, source = message
         logging.getLogger("tether").setLevel(settings.logging.level)
