@@ -52,16 +52,20 @@ demo-spider: $(STAMP) web
 		--step "walk turn-left --yaw-rate 0.1" --step "sleep 12" --step "walk stop" --step "sleep 6" \
 		--step stop --step "sleep 6" --step status
 
+# The whole suite, each test once: all but the real-time ones beside each other on the two cores, then the real-time
+# core's and the hardware-in-loop relay and CAN tests under two CPU hogs (test-loaded).
+PYTEST = $(BIN)/python -m pytest -q -n 2 --dist worksteal
 test: $(STAMP) firmware-test web
 	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || [ -n "$$CHROMIUM" ] || \
 		echo "make test: no Chromium on this machine: the browser tests (tests/browser) will be SKIPPED"
-	$(BIN)/python -m pytest -q -n 2 --dist worksteal
+	$(PYTEST) $(addprefix --ignore=,$(LOADED_TESTS))
+	@$(MAKE) --no-print-directory test-loaded
 
-# The core's and the hardware-in-loop tests again, with two CPU hogs at nice 0 keeping both cores busy (the end-to-end
-# tests run beside the other pytest process's in make test).
+# The core's and the hardware-in-loop relay and CAN tests with two CPU hogs at nice 0 keeping both cores busy, two
+# at a time as make test runs the rest: their timing holds on a host that is anything but quiet.
 LOADED_TESTS = tests/test_core.py tests/hil/test_relay.py tests/hil/test_can.py
 test-loaded: $(STAMP) web
-	$(BIN)/python -m tests.hogs -n 2 -- $(BIN)/python -m pytest -q -p no:cacheprovider $(LOADED_TESTS)
+	$(BIN)/python -m tests.hogs -n 2 -- $(PYTEST) -p no:cacheprovider $(LOADED_TESTS)
 
 # The Arduino relay's portable C++ core, built and tested on the host against the shared vectors.
 CXX ?= g++

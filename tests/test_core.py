@@ -87,8 +87,10 @@ def test_a_core_that_crashes_faults_the_machine_says_why_and_keeps_the_job(tethe
             first = [a["feedback"] for a in st["axes"]]
             await asyncio.sleep(0.3)
             assert [a["feedback"] for a in (await status(client))["axes"]] == first
-            # The interrupted job is offered from the journal, as after a power loss.
-            assert st["interrupted"] is not None and "spiral" in st["interrupted"], st["interrupted"]
+            # The interrupted job is offered from the journal, as after a power loss (once the new core is up).
+            st = await until(lambda: status(client), lambda s: s["interrupted"] is not None, timeout=10,
+                             what="the interrupted job offered")
+            assert "spiral" in st["interrupted"], st["interrupted"]
             await until(lambda: status(client), lambda s: s["transports"][0]["state"] != "closed", timeout=10,
                         what="the links up")
             await client.call("clear")
