@@ -33,6 +33,7 @@ from tether.daemon.settings import Settings
 from tether.daemon.snapshot import JobView, Snapshot
 from tether.daemon.spawn import become_child, renice
 from tether.daemon.state import Event, IllegalTransition, State, allowed_events
+from tether.daemon.tension import NoTorqueMode, TensionRefused
 from tether.daemon.transports.base import TransportError
 from tether.planners.base import Job, JobError
 from tether.protocol.errors import ErrorCode, RpcError
@@ -59,6 +60,12 @@ def illegal(exc: IllegalTransition) -> RpcError:
                     f"cannot {exc.event.value} while {exc.state.value}; allowed here: "
                     f"{', '.join(e.value for e in allowed)}",
                     {"state": exc.state.value, "event": exc.event.value, "allowed": [e.value for e in allowed]})
+
+
+def tension_refused(exc: TensionRefused) -> RpcError:
+    if isinstance(exc, NoTorqueMode):
+        return RpcError(ErrorCode.INVALID_SETTINGS, str(exc), {"field": exc.field})
+    return RpcError(ErrorCode.BUSY, str(exc))
 
 
 def over_budget(exc: WireBudgetExceeded, source: str) -> RpcError:
@@ -116,7 +123,8 @@ class Core:
 
     def _moving(self) -> bool:
         machine = self.machine
-        return machine.state.state in MOTION or not machine.limiter.at_rest
+        # Tensioned cables are watched at the full rate: the encoders move with the effector.
+        return machine.state.state in MOTION or not machine.limiter.at_rest or machine.tensioned is not None
 
     def _publish(self, info: TickInfo) -> None:
         if info.index != self.machine.tick_index:
@@ -194,7 +202,8 @@ class Core:
             progress=planner.progress() if job is not None else (0.0, 0.0, 0.0),
             speed_factor=planner.speed_factor, planner=planner.snapshot(), loop=self._loop_figures,
             transports=self._transport_figures, rate_hz=machine.rate_hz, dropped=self._dropped, samples=samples,
-            requested=None if machine.requested is None or info is None else machine.requested.tolist())
+            requested=None if machine.requested is None or info is None else machine.requested.tolist(),
+            tension_n=None if machine.tensioned is None else machine.tensioned.tension_n)
 
     # ----- commands --------------------------------------------------------------------------------------------
 
@@ -210,6 +219,7 @@ class Core:
                 return
             request_id, name, args = message
             if name == "close":
+                self.machine.release()  # a tetherd that stops leaves no cable pulling
                 self.channel.send(("reply", request_id, True, None))
                 return
             if self.loop.idle:
@@ -218,6 +228,10 @@ class Core:
                 result = handlers[name](*args)
             except RpcError as exc:
                 self._reply(request_id, False, (int(exc.code), exc.message, exc.data))
+                continue
+            except TensionRefused as exc:  # a move, or torque mode, refused: the message says why
+                error = tension_refused(exc)
+                self._reply(request_id, False, (int(error.code), error.message, error.data))
                 continue
             except Exception as exc:  # a bug in a command must not take the core down: say it, keep ticking
                 log.exception("core command %s failed", name)
@@ -252,6 +266,7 @@ class Core:
             "fire": self._fire, "estop": self._estop, "begin": self._begin,
             "speed": self._speed, "extrude": self._extrude, "restore": self._restore, "topics": self._topics,
             "clear": self._clear, "method": self._method, "apply": self._apply, "fault": self.machine_fault,
+            "tension": self._tension, "release": self._release,
         }
 
     def _fire(self, event: Event) -> tuple[State, State]:
@@ -263,6 +278,16 @@ class Core:
             raise over_budget(exc, self.source) from None
         log.info("%s: %s -> %s", event.value, previous.value, state.value)
         return previous, state
+
+    def _tension(self, cables: list[str], tension_n: float, max_speed_mm_s: float) -> list[str]:
+        """Calibration: ``cables`` to torque mode at ``tension_n``; the transports that now pull."""
+        self.machine.tension(cables, tension_n, max_speed_mm_s)
+        assert self.machine.tensioned is not None
+        return [slot.transport.name for slot in self.machine.tensioned.slots]
+
+    def _release(self) -> bool:
+        """Calibration: back to position control where the encoders are; False when nothing was tensioned."""
+        return self.machine.release()
 
     def machine_fault(self, reason: str) -> State:
         self.machine.fault(reason)
@@ -309,6 +334,7 @@ class Core:
             raise RpcError(ErrorCode.NOT_FOUND, "no interrupted job is loaded")
         if machine.state.state is not State.READY:
             raise illegal(IllegalTransition(machine.state.state, Event.RESUME))
+        machine.check_not_tensioned("resume")
         try:
             machine.planner.restore(job, machine.limiter.position, record)
         except JobError as exc:
@@ -355,6 +381,8 @@ class Core:
     async def _apply(self, new: Settings, source: str, rebuild: bool) -> None:
         """Make ``new`` the settings in force; tetherd has checked which changes need the machine idle."""
         if rebuild:
+            if self.machine.tensioned is not None:
+                raise RpcError(ErrorCode.BUSY, "the cables are tensioned for calibration: release them first")
             if not self.machine.idle:
                 raise RpcError(ErrorCode.BUSY, f"the machine is {self.machine.state.state.value} with a job "
                                "loaded; stop the job first")

@@ -20,10 +20,16 @@ from tether.daemon.plugins import planner_class, transport_class
 from tether.daemon.safety import Limiter, LimitFault
 from tether.daemon.settings import Settings
 from tether.daemon.state import LATCHED, MOVING, Event, IllegalTransition, State, StateMachine
+from tether.daemon.tension import Tensioned, TensionRefused
 from tether.daemon.transports.base import LinkState, Transport, TransportError, WireBudget, bound_axes
 from tether.planners.base import AxisSpec, Feedback, FloatArray, Job, Motion, Planner
 
 log = logging.getLogger(__name__)
+
+#: Where the cables may be put in torque mode: no job running.
+AT_REST_STATES = (State.IDLE, State.READY)
+#: Events that would move the axes, or plan from where they are: refused while the cables are tensioned.
+MOVES = (Event.LOAD, Event.START, Event.RESUME, Event.REVERSE)
 
 MOTION = {State.RUNNING: Motion.FORWARD, State.PAUSED: Motion.HOLD, State.STOPPING: Motion.HOLD,
           State.REVERSING: Motion.REVERSE}
@@ -76,6 +82,8 @@ class Machine:
         self.rate_hz = settings.loop.rate_hz  # the loop rate in force (the service updates it)
         self.unopened: set[str] = set()  # transports that failed to open at start (open(keep_going=True))
         self.job_ran = False  # the current job has run since it was made current (start then means restart)
+        self.tensioned: Tensioned | None = None  # calibration: cables held at a tension (torque mode)
+        self.unheld: set[int] = set()  # axes cut while tensioned: where they are is known again after clear
 
     def _build_transports(self, settings: Settings) -> list[TransportSlot]:
         slots = []
@@ -107,6 +115,7 @@ class Machine:
         self.limiter.reset(np.where(known, self.feedback.position, self.axes.home))
 
     async def close(self) -> None:
+        self.release()  # back to position control first: closing idles the drives, nothing is left pulling
         for slot in self.slots:
             try:
                 await slot.transport.close()
@@ -137,6 +146,8 @@ class Machine:
         for slot in self.slots:
             if slot.transport.state is LinkState.FAULTED and self.state.state not in LATCHED:
                 self.fault(slot.transport.reason or f"transport {slot.transport.name} faulted")
+        if self.tensioned is not None:
+            self._watch_tension(dt)
         state = self.state.state
         self.requested = None
         if state in MOVING:
@@ -166,6 +177,21 @@ class Machine:
         if self.planner.job is not None:
             self._pump(PUMP_SHARE * dt)
 
+    def _watch_tension(self, dt_s: float) -> None:
+        """While the cables pull: the setpoints follow the encoders; feedback past a limit, or too fast, or any
+        fault or stop that came from elsewhere, ends torque mode (position held where the encoders are)."""
+        tensioned = self.tensioned
+        assert tensioned is not None
+        if self.state.state not in AT_REST_STATES:
+            self.release()
+            return
+        problem = tensioned.problem(self.feedback, dt_s)
+        if problem is not None:
+            self.fault(f"calibration: {problem}")
+            self.release()
+            return
+        self.limiter.follow(tensioned.indices, self.feedback.position[tensioned.indices])
+
     def _pump(self, budget_s: float) -> None:
         """Reading ahead happens after the tick, in its slack, never inside it."""
         try:
@@ -190,6 +216,8 @@ class Machine:
             return previous, self.estop("estop requested")
         if event is Event.CLEAR:
             return previous, self._clear()
+        if event in MOVES:
+            self.check_not_tensioned(event.value)
         if event is Event.START and self.planner.job is None:
             raise IllegalTransition(previous, event)
         if event is Event.START:
@@ -215,6 +243,9 @@ class Machine:
                 slot.transport.estop()
             except Exception:
                 log.exception("estop on transport %s", slot.transport.name)
+        if self.tensioned is not None:  # the drives are cut: nothing pulls; where the axes end up is read at clear
+            self.unheld.update(int(i) for i in self.tensioned.indices)
+            self.tensioned = None
         self.limiter.freeze()
         self.state.fire(Event.ESTOP, reason=reason)
         log.warning("e-stop: %s", reason)
@@ -245,8 +276,11 @@ class Machine:
         for slot in self.slots:
             if slot.transport.state is not LinkState.ACTIVE or self.state.state is State.ESTOP:
                 await slot.transport.recover()
-                if slot.transport.name in self.unopened:  # first time up: its axes start from where they are
+                unheld = [int(i) for i in slot.indices if int(i) in self.unheld]
+                if slot.transport.name in self.unopened or unheld:
+                    # First time up, or cut while it pulled: its axes start from where they are.
                     self.unopened.discard(slot.transport.name)
+                    self.unheld.difference_update(unheld)
                     self._read_feedback()
                     position = self.limiter.position.copy()
                     measured = self.feedback.position[slot.indices]
@@ -257,10 +291,61 @@ class Machine:
         """Make a job prepared off the core current (between ticks); the state must allow ``load``."""
         if not self.state.can(Event.LOAD):
             raise IllegalTransition(self.state.state, Event.LOAD)
+        self.check_not_tensioned("load")
         self.check_wire_budget()
         self.planner.begin(job, self.limiter.position)
         self.job_ran = False
         self.state.fire(Event.LOAD)
+
+    # ----- calibration's torque mode ------------------------------------------------------------------------
+
+    def tension(self, cables: list[str], tension_n: float, max_speed_mm_s: float) -> None:
+        """Hold ``cables`` at ``tension_n`` in torque mode (between ticks), from idle or ready with the axes at
+        rest; TensionRefused says why not. The limits layer then watches them (``Tensioned``)."""
+        state = self.state.state
+        if self.tensioned is not None:
+            raise TensionRefused("the cables are already tensioned")
+        if state not in AT_REST_STATES:
+            raise TensionRefused(f"cannot tension the cables while {state.value}: only from idle or ready, with no "
+                                 "job running")
+        if not self.limiter.at_rest:
+            raise TensionRefused("the axes are still moving: tension them once they are at rest")
+        unknown = [c for c in cables if c not in self.axes.names]
+        if unknown:
+            raise TensionRefused(f"no axis {', '.join(unknown)}")
+        indices = [self.axes.names.index(c) for c in cables]
+        slots = Tensioned.slots_for(indices, self.axes, [(s.transport, s.indices) for s in self.slots])
+        self._read_feedback()
+        unknown_at = [c for c, i in zip(cables, indices, strict=True) if not np.isfinite(self.feedback.position[i])]
+        if unknown_at:
+            raise TensionRefused(f"no feedback from {', '.join(unknown_at)}: where the cables are is not known")
+        for slot in slots:
+            slot.transport.hold_tension(np.full(len(slot.indices), tension_n))
+        self.tensioned = Tensioned(slots, self.axes, tension_n, max_speed_mm_s, self.feedback.position)
+        log.info("calibration: %s held at %g N (torque mode)", ", ".join(cables), tension_n)
+
+    def release(self) -> bool:
+        """Leave torque mode: position control, holding where the encoders are (nothing moves). False when the
+        cables were not tensioned."""
+        tensioned, self.tensioned = self.tensioned, None
+        if tensioned is None:
+            return False
+        self._read_feedback()
+        for slot in tensioned.slots:
+            measured = self.feedback.position[slot.indices]
+            at = np.where(np.isfinite(measured), measured, self.limiter.position[slot.indices])
+            try:
+                slot.transport.hold_position(at)
+            except Exception:  # a link that is gone: its devices' own watchdogs idle them
+                log.exception("calibration: holding position on transport %s", slot.transport.name)
+            self.limiter.follow(slot.indices, at)
+        log.info("calibration: torque mode ended, position held where the encoders are")
+        return True
+
+    def check_not_tensioned(self, what: str) -> None:
+        if self.tensioned is not None:
+            raise TensionRefused(f"cannot {what} while the cables are tensioned for calibration: release them first "
+                                 "(tetherctl calibrate collect does, or the calibrate.release method)")
 
     def check_wire_budget(self) -> None:
         """Raises WireBudgetExceeded when a transport cannot carry a setpoint every tick at the loop rate."""

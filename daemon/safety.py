@@ -46,6 +46,12 @@ class Limiter:
         self.position = np.clip(position, self.axes.min_pos, self.axes.max_pos)
         self.velocity = np.zeros_like(position)
 
+    def follow(self, indices: np.ndarray, position: FloatArray) -> None:
+        """Axes ``indices`` moved without the limits layer commanding them (calibration's torque mode): their output
+        is where they are, at rest. Not clipped: an axis found past a limit is held there, not pulled back."""
+        self.position[indices] = position
+        self.velocity[indices] = 0.0
+
     def _refuse(self, index: int, value: float, reason: str) -> LimitFault:
         return LimitFault(self.axes.names[index], value, reason)
 

@@ -35,7 +35,7 @@ from tether.daemon.recorder import Recorder
 from tether.daemon.server import Connection, Route, Server, SocketGroupRefused, SocketInUse
 from tether.daemon.settings import Settings, SettingsError, changed_fields, load_settings, with_value
 from tether.daemon.simulator_process import SimulatorProcess
-from tether.daemon.simulators import FaultsResult, InjectParams, InjectResult
+from tether.daemon.simulators import SIM_METHODS, FaultsResult, InjectParams, InjectResult, SimStateResult
 from tether.daemon.snapshot import JobView, Snapshot
 from tether.daemon.state import TRANSITIONS, Event, IllegalTransition, State
 from tether.daemon.worker import PreflightCancelled, PreflightWorker
@@ -498,14 +498,13 @@ class Service:
             "stop": self._stop, "estop": self._estop, "clear": self._clear, "set": self._set,
             "settings.get": self._settings_get, "reload": self._reload, "subscribe": self._subscribe,
             "unsubscribe": self._unsubscribe, "schema": self._schema,
+            "calibrate.tension": self._calibrate_tension, "calibrate.release": self._calibrate_release,
+            "calibrate.sample": self._calibrate_sample,
         }
         routes = {name: Route(m.METHODS[name], handler) for name, handler in handlers.items()}
         if self.simulators is not None:
-            routes["sim.inject"] = Route(m.MethodSpec(InjectParams, InjectResult, "control",
-                                                      "make a simulated device show a fault (--sim)"), self._inject)
-            routes["sim.faults"] = Route(m.MethodSpec(m.NoParams, FaultsResult, "read",
-                                                      "the faults each simulated transport can show (--sim)"),
-                                         self._faults)
+            sim_handlers = {"sim.inject": self._inject, "sim.faults": self._faults, "sim.state": self._sim_state}
+            routes |= {name: Route(SIM_METHODS[name], handler) for name, handler in sim_handlers.items()}
         for name, method in self.planner.methods().items():
             spec = m.MethodSpec(method.params, method.result, method.access, method.summary)
             routes[name] = Route(spec, self._planner_method(name))
@@ -715,11 +714,91 @@ class Service:
         assert self.simulators is not None
         return FaultsResult(transports=await self.simulators.faults())
 
+    async def _sim_state(self, params: BaseModel, conn: Connection) -> SimStateResult:
+        assert self.simulators is not None
+        return SimStateResult(transports=await self.simulators.state())
+
+    # ----- calibration (torque mode, still readings) -----------------------------------------------------------
+
+    def _calibration(self) -> Any:
+        """The G-code planner's options (GcodeOptions): its cables and [calibration] section."""
+        if self.settings.planner.kind != "gcode":
+            raise RpcError(ErrorCode.METHOD_NOT_FOUND, f"calibration is for the cable printer: the planner in force "
+                           f"is {self.settings.planner.kind!r}")
+        from tether.planners.gcode.options import GcodeOptions  # late: only a cable printer's tetherd needs it
+
+        return GcodeOptions.model_validate(self.settings.planner.options)
+
+    async def _calibrate_tension(self, params: BaseModel, conn: Connection) -> m.CalibrateTensionResult:
+        assert isinstance(params, m.CalibrateTensionParams)
+        options = self._calibration()
+        tension_n = params.tension_n or options.calibration.tension_n
+        cables = list(options.cables)
+        transports = await self._core_call("tension", cables, tension_n, options.calibration.max_speed_mm_s)
+        log.info("calibration: %d cables at %g N", len(cables), tension_n)
+        return m.CalibrateTensionResult(cables=cables, tension_n=tension_n, transports=transports)
+
+    async def _calibrate_release(self, params: BaseModel, conn: Connection) -> m.CalibrateReleaseResult:
+        released = await self._core_call("release")
+        return m.CalibrateReleaseResult(released=released, state=self.snapshot.state)
+
+    async def _calibrate_sample(self, params: BaseModel, conn: Connection) -> m.CalibrateSampleResult:
+        """Follow the snapshots until every cable's average over the first half of the window and over the second
+        agree within still_mm; the readings are the window's mean (the encoders' noise averages out)."""
+        assert isinstance(params, m.CalibrateSampleParams)
+        options = self._calibration()
+        settle_s = params.settle_s or options.calibration.settle_s
+        still_mm = params.still_mm or options.calibration.still_mm
+        names = list(self.settings.axes)
+        cables = list(options.cables)
+        index = [names.index(c) for c in cables]
+        started = time.monotonic()
+        window: list[tuple[float, list[float]]] = []
+        last_tick = -1
+        while True:
+            snap = self.snapshot
+            if snap.tension_n is None:
+                why = f": {snap.state.value}, {snap.reason}" if snap.reason else ""
+                raise RpcError(ErrorCode.FAULT, f"the cables are not tensioned{why}")
+            if snap.tick != last_tick:
+                last_tick = snap.tick
+                readings = [snap.feedback_position[i] for i in index]
+                if any(r is None for r in readings):
+                    window = []
+                else:
+                    window.append((snap.t, cast(list[float], readings)))
+                    window = [w for w in window if w[0] >= snap.t - settle_s]
+                    found = _still(window, settle_s, still_mm)
+                    if found is not None:
+                        mean, spread = found
+                        return m.CalibrateSampleResult(name=params.name, cables=cables, readings_mm=mean,
+                                                       spread_mm=spread, count=len(window),
+                                                       waited_s=time.monotonic() - started)
+            if time.monotonic() - started > params.timeout_s:
+                raise RpcError(ErrorCode.BUSY, f"the cables did not keep still within {still_mm:g} mm over "
+                               f"{settle_s:g} s for {params.timeout_s:g} s: is the effector moving?")
+            await asyncio.sleep(0.005)
+
     async def _schema(self, params: BaseModel, conn: Connection) -> m.SchemaResult:
         # Building it takes ~10 ms: once per set of routes, not once per request.
         if self._schema_cache is None or self._schema_cache[0] is not self.routes:
             self._schema_cache = (self.routes, m.schema_of({name: route.spec for name, route in self.routes.items()}))
         return self._schema_cache[1]
+
+
+def _still(window: list[tuple[float, list[float]]], settle_s: float, still_mm: float
+           ) -> tuple[list[float], list[float]] | None:
+    """Mean and standard deviation of each reading over ``window`` ((t, readings) oldest first) when it spans
+    ``settle_s`` and its halves' means agree within ``still_mm``; else None."""
+    if len(window) < 4 or window[-1][0] - window[0][0] < 0.95 * settle_s:
+        return None
+    import numpy as np  # late: most tetherds never calibrate
+
+    values = np.array([w[1] for w in window])
+    half = len(values) // 2
+    if float(np.max(np.abs(values[:half].mean(axis=0) - values[half:].mean(axis=0)))) > still_mm:
+        return None
+    return values.mean(axis=0).tolist(), values.std(axis=0).tolist()
 
 
 def _journal_of(settings: Settings) -> Journal:

@@ -156,6 +156,12 @@ class SimulatorProcess:
         faults: dict[str, dict[str, str]] = await self._call("faults")
         return faults
 
+    async def state(self) -> dict[str, dict[str, Any]]:
+        if not self.alive():
+            return {}
+        state: dict[str, dict[str, Any]] = await self._call("state")
+        return state
+
     async def stop(self) -> None:
         """Stop the simulators and the child, within STOP_TIMEOUT_S + EXIT_TIMEOUT_S."""
         self._stopping = True  # its exit is no news now
@@ -224,6 +230,8 @@ class _Child:
             return self.host.inject(*args)
         if method == "faults":
             return self.host.faults()
+        if method == "state":
+            return self.host.state()
         raise ValueError(f"no request {method!r}")
 
     async def serve(self, channel: Channel) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 from dataclasses import dataclass, field
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -20,6 +21,7 @@ from tether.daemon.plugins import transport_class
 from tether.daemon.settings import Settings, SettingsError, TransportSection, simulated
 from tether.daemon.sim.slcan import SlcanBridge
 from tether.daemon.transports.base import Simulator, bound_axes
+from tether.protocol.messages import MethodSpec, NoParams
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +116,9 @@ class SimulatorHost:
     def faults(self) -> dict[str, dict[str, str]]:
         return {name: dict(running.simulator.FAULTS) for name, running in self.running.items()}
 
+    def state(self) -> dict[str, dict[str, Any]]:
+        return {name: running.simulator.state() for name, running in self.running.items()}
+
 
 async def _stop(running: Running) -> None:
     """The bridge first: the transport loses the adapter before the simulated devices go."""
@@ -146,3 +151,17 @@ class InjectResult(BaseModel):
 
 class FaultsResult(BaseModel):
     transports: dict[str, dict[str, str]] = Field(description="per simulated transport: fault -> what it does")
+
+
+class SimStateResult(BaseModel):
+    transports: dict[str, dict[str, Any]] = Field(description="per simulated transport: what its devices show now "
+                                                  "(a true cable machine's effector, each node's control mode)")
+
+
+#: The methods tetherd adds under --sim (the service's routes, the protocol reference).
+SIM_METHODS = {
+    "sim.inject": MethodSpec(InjectParams, InjectResult, "control", "make a simulated device show a fault (--sim)"),
+    "sim.faults": MethodSpec(NoParams, FaultsResult, "read", "the faults each simulated transport can show (--sim)"),
+    "sim.state": MethodSpec(NoParams, SimStateResult, "read", "what the simulated devices show now: a true cable "
+                            "machine's effector position, each node's mode (--sim)"),
+}

@@ -46,3 +46,5 @@ class Snapshot:
     #: What the planner asked for before the limits layer (None: the tick held or braked): the limiter's action
     #: is requested - position.
     requested: list[float] | None = None
+    #: Calibration: the cables are held at this tension (N, torque mode); None: position control.
+    tension_n: float | None = None

@@ -167,6 +167,8 @@ class StatusResult(Result):
     uptime_s: float
     interrupted: str | None = Field(None, description="a job interrupted by a crash or power loss, loaded and "
                                                       "waiting for `resume --from-journal` (or why it cannot be)")
+    tension_n: float | None = Field(None, description="calibration: the cables are held at this tension (N, torque "
+                                                      "mode); none: position control")
 
 
 # ----- settings ------------------------------------------------------------------------------------------------
@@ -249,6 +251,43 @@ class PingResult(Result):
     monotonic_s: float = Field(description="the daemon's monotonic clock, for latency checks")
 
 
+# ----- calibration ---------------------------------------------------------------------------------------------
+
+
+class CalibrateTensionParams(Message):
+    tension_n: float | None = Field(None, gt=0.0, le=1000.0, description="each cable's tension, N (default: the "
+                                    "settings' planner.options.calibration.tension_n)")
+
+
+class CalibrateTensionResult(Result):
+    cables: list[str] = Field(description="the axes now held at a tension")
+    tension_n: float
+    transports: list[str] = Field(description="the transports whose drives are in torque mode")
+
+
+class CalibrateReleaseResult(Result):
+    released: bool = Field(description="false: the cables were not tensioned")
+    state: State
+
+
+class CalibrateSampleParams(Message):
+    name: str | None = Field(None, max_length=200, description="the sample's name, as the samples file keeps it")
+    settle_s: float | None = Field(None, gt=0.0, le=60.0, description="how long the readings must stay still; they "
+                                   "are averaged over it (default: calibration.settle_s)")
+    still_mm: float | None = Field(None, gt=0.0, le=10.0, description="how far each cable's average may drift "
+                                   "between the window's halves (default: calibration.still_mm)")
+    timeout_s: float = Field(60.0, gt=0.0, le=3600.0, description="give up when the pose is not still by then")
+
+
+class CalibrateSampleResult(Result):
+    name: str | None
+    cables: list[str]
+    readings_mm: list[float] = Field(description="each cable's encoder reading, mm, averaged over the still window")
+    spread_mm: list[float] = Field(description="each cable's standard deviation over the window")
+    count: int = Field(description="feedback samples averaged")
+    waited_s: float = Field(description="how long the pose took to be still")
+
+
 # ----- schema --------------------------------------------------------------------------------------------------
 
 
@@ -285,6 +324,11 @@ METHODS: dict[str, MethodSpec] = {
     "subscribe": MethodSpec(SubscribeParams, SubscribeResult, "read", SUMMARIES["subscribe"]),
     "unsubscribe": MethodSpec(UnsubscribeParams, Empty, "read", SUMMARIES["unsubscribe"]),
     "schema": MethodSpec(NoParams, SchemaResult, "read", SUMMARIES["schema"]),
+    "calibrate.tension": MethodSpec(CalibrateTensionParams, CalibrateTensionResult, "control",
+                                    SUMMARIES["calibrate.tension"]),
+    "calibrate.release": MethodSpec(NoParams, CalibrateReleaseResult, "control", SUMMARIES["calibrate.release"]),
+    "calibrate.sample": MethodSpec(CalibrateSampleParams, CalibrateSampleResult, "read",
+                                   SUMMARIES["calibrate.sample"]),
 }
 
 

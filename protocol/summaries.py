@@ -19,6 +19,9 @@ SUMMARIES: dict[str, str] = {
     "subscribe": "receive topic samples as notifications",
     "unsubscribe": "end a subscription",
     "schema": "JSON Schema of every message",
+    "calibrate.tension": "cable printer calibration: hold every cable at a tension (torque mode), from idle or ready",
+    "calibrate.release": "end calibration's torque mode: position control where the encoders are",
+    "calibrate.sample": "wait until the tensioned cables' encoders are still; their averaged readings",
 }
 
 TOPICS = ("status", "setpoints", "feedback")

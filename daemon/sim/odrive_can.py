@@ -17,6 +17,7 @@ import random
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import can
 import numpy as np
@@ -227,6 +228,16 @@ class OdriveCanSimulator(Simulator):
             return self.held
         readings, _ = self.turns.from_turns(self.motors.position, np.zeros(len(self.nodes)))
         return self.truth.pose(self.truth.free_lengths(readings[self._cable_order]))
+
+    def state(self) -> dict[str, Any]:
+        """The true effector (None without a truth) and each node's axis state and control mode, by node id."""
+        if self.bus is not None:
+            self._advance()
+        effector = self.effector_mm()
+        return {"effector_mm": None if effector is None else [float(v) for v in effector],
+                "nodes": {str(n.node_id): {"state": cs.state_name(n.state),
+                                           "control_mode": cs.ControlMode(n.control_mode).name.lower()}
+                          for n in self.nodes}}
 
     def _send_estimates(self, stamp: float) -> None:
         self._advance()

@@ -10,7 +10,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from pydantic import BaseModel
 
@@ -67,6 +67,10 @@ class Simulator(ABC):
         Raises ValueError naming what is wrong with the request."""
         raise ValueError(f"{type(self).__name__} injects no faults")
 
+    def state(self) -> dict[str, Any]:
+        """What the simulated devices show now, for tests and operators (``sim.state``): plain JSON values."""
+        return {}
+
 
 class TransportError(Exception):
     """A transport that cannot open or has failed; the message says which device and why."""
@@ -74,6 +78,9 @@ class TransportError(Exception):
 
 class Transport(ABC):
     Options: ClassVar[type[BaseModel]]
+    #: The devices can hold each axis at a force instead of a position (calibration's collect): the transport
+    #: implements ``hold_tension`` and ``hold_position``.
+    TORQUE_MODE: ClassVar[bool] = False
 
     def __init__(self, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> None:
         self.name = name
@@ -111,6 +118,14 @@ class Transport(ABC):
     @abstractmethod
     def estop(self) -> None:
         """Cut the drives now. Never blocks."""
+
+    def hold_tension(self, tensions_n: FloatArray) -> None:
+        """Every axis of this transport holds its cable at ``tensions_n`` (N): torque mode. Never blocks."""
+        raise TransportError(f"{self.name}: a {self.kind} transport has no torque mode")
+
+    def hold_position(self, position: FloatArray) -> None:
+        """Back from torque mode to position control, holding ``position`` (axis units). Never blocks."""
+        raise TransportError(f"{self.name}: a {self.kind} transport has no torque mode")
 
     def wire_budget(self) -> WireBudget | None:
         """The link's capacity; None when it has no wire (an in-process simulation)."""

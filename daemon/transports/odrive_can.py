@@ -121,6 +121,7 @@ def describe_error_frame(msg: can.Message) -> str:
 
 class OdriveCanTransport(Transport):
     Options = OdriveCanOptions
+    TORQUE_MODE = True
 
     def __init__(self, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> None:
         super().__init__(name, options, axes)

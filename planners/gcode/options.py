@@ -55,7 +55,14 @@ class CalibrationOptions(_Model):
     poses: int = Field(20, ge=5, le=1000, description="poses of the collect pattern")
     pattern_share: float = Field(0.95, gt=0.0, le=1.0, description="share of the build volume the pattern spans, "
                                                                   "about its centre")
-    settle_s: float = Field(1.0, gt=0.0, le=60.0, description="how long a pose is held still before it is read")
+    settle_s: float = Field(1.0, gt=0.0, le=60.0, description="how long a pose must stay still to be read: its "
+                            "readings are averaged over this long")
+    still_mm: float = Field(0.05, gt=0.0, le=10.0, description="a pose is still when each cable's average over the "
+                            "first half of settle_s and over the second differ by at most this")
+    max_speed_mm_s: float = Field(100.0, gt=0.0, description="while the cables are tensioned, a cable moving faster "
+                                  "than this is a fault (the machine holds position where it is)")
+    collect_speed_mm_s: float | None = Field(None, gt=0.0, description="collect --pattern moves between poses at "
+                                             "this effector speed (default: max_speed_mm_s of the planner)")
     gauge_plane: list[str] | None = Field(None, min_length=3, description="anchors that fix the floor plane and "
                                           "origin (default: the lowest anchors)")
     gauge_x: str | None = Field(None, description="the gauge anchor whose azimuth fixes the x axis (default: the "
