@@ -19,6 +19,9 @@ from tether.planners.base import AxisSpec, Feedback, FloatArray
 
 #: Speeds are measured over at least this long: one tick's difference of two noisy estimates would be mostly noise.
 SPEED_WINDOW_S = 0.05
+#: The winches take up their cables' slack as torque mode begins (a jump of the zero errors' size, quickly): the
+#: speed bound applies from this long after, the limits throughout.
+TAKE_UP_S = 0.5
 
 
 class TensionRefused(Exception):
@@ -53,6 +56,7 @@ class Tensioned:
         self.max_speed_mm_s = max_speed_mm_s
         self._checkpoint = position[self.indices].copy()
         self._elapsed_s = 0.0
+        self._take_up_s = TAKE_UP_S
 
     def problem(self, feedback: Feedback, dt_s: float) -> str | None:
         """Why the machine must leave torque mode now (a fault's reason), or None."""
@@ -68,6 +72,10 @@ class Tensioned:
             side, bound = ("below the minimum", self.axes.min_pos[idx][k]) if low[k] else \
                 ("above the maximum", self.axes.max_pos[idx][k])
             return f"{names[k]}: feedback {position[k]:.6g} mm {side} {bound:g} mm while tensioned"
+        if self._take_up_s > 0.0:
+            self._take_up_s -= dt_s
+            self._checkpoint = position.copy()
+            return None
         speed = np.where(np.isfinite(velocity), np.abs(velocity), 0.0)
         self._elapsed_s += dt_s
         if self._elapsed_s >= SPEED_WINDOW_S:
