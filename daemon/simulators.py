@@ -64,7 +64,7 @@ class SimulatorHost:
         cls = transport_class(section.kind)
         axes = [binding for _, binding in bound_axes(settings.axes, name)]
         key = json.dumps([section.model_dump(mode="json"),
-                          [[a.name, a.address, a.settings.model_dump(mode="json")] for a in axes]], sort_keys=True)
+                          [[a.name, a.address, cls.simulated_device(a.settings)] for a in axes]], sort_keys=True)
         current = self.running.get(name)
         if current is not None and current.key == key:
             prepared.running[name] = current

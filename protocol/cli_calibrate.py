@@ -1,6 +1,8 @@
 """``tetherctl calibrate``: the cable printer's calibration from its own encoders (no daemon needed to solve).
 
-``pattern`` prints the poses to hold the effector at; ``solve SAMPLES`` fits anchors and zero offsets to the
+``pattern`` prints the poses to hold the effector at; ``collect`` reads them through a running tetherd (the machine
+moves itself through the pattern, or ``--manual``: the operator moves the effector by hand) into a samples file;
+``solve SAMPLES`` fits anchors and zero offsets to the
 encoder readings taken there and writes the result; ``apply RESULT`` shows what changes in the settings file,
 checks the new file as tetherd would, writes it and asks a running tetherd to reload it. The samples file is JSON:
 ``{"cables": ["cable1", ...], "samples": [{"name": "pose1", "readings_mm": [...]}, ...]}``, one reading per cable
@@ -10,8 +12,11 @@ in that order, in the axes' own mm (what ``tetherctl status`` shows as each axis
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -22,6 +27,10 @@ from rich.table import Table
 from rich.text import Text
 
 from tether.protocol.cli import EXIT_ERROR, EXIT_OK, CommandFactory, _print_json, command_group
+from tether.protocol.client import Client
+
+#: How often collect polls the daemon's status while a move to a pose runs.
+POLL_S = 0.05
 
 EXIT_USAGE = 2
 
@@ -93,6 +102,104 @@ def _pattern(args: argparse.Namespace, out: Console) -> int:
     for j, p in enumerate(poses):
         table.add_row(f"pose{j + 1}", *(f"{v:.1f}" for v in p))
     out.print(table)
+    return EXIT_OK
+
+
+def _write_samples(path: str, cables: list[str], samples: list[dict[str, Any]]) -> None:
+    """The samples file, written whole after every sample (an interrupted collect keeps what it read)."""
+    target = Path(path)
+    tmp = target.with_name(f".{target.name}.tmp")
+    tmp.write_text(json.dumps({"cables": cables, "samples": samples}, indent=1) + "\n")
+    os.replace(tmp, target)
+
+
+async def _move_to(client: Client, gcode_mm: np.ndarray, feed_mm_min: float, name: str) -> None:
+    """One small job through the planner and the limits layer: a straight move to ``gcode_mm`` (G-code frame)."""
+    x, y, z = (f"{v:.3f}" for v in gcode_mm)
+    await client.call("load", {"program": f"G21\nG90\nG1 X{x} Y{y} Z{z} F{feed_mm_min:.0f}\n", "name": name})
+    await client.call("start")
+    while True:
+        status = await client.call("status")
+        if status["state"] in ("fault", "estop"):
+            raise _Stopped(f"the move to {name} ended in {status['state']}: {status['reason']}")
+        if status["state"] == "idle" and status["job"] is None:
+            return
+        await asyncio.sleep(POLL_S)
+
+
+class _Stopped(Exception):
+    """The machine stopped collect (a fault, an e-stop): the message says why."""
+
+
+async def _sample(client: Client, name: str, out: Console) -> dict[str, Any]:
+    reading = await client.call("calibrate.sample", {"name": name}, timeout=None)
+    spread = max(reading["spread_mm"])
+    out.print(f"{name}: read {reading['count']} times over the still window (spread up to {spread:.3f} mm)")
+    return {"name": name, "readings_mm": [round(float(v), 4) for v in reading["readings_mm"]]}
+
+
+async def _collect_pattern(client: Client, options: Any, out: Console, path: str) -> list[dict[str, Any]]:
+    from tether.planners.gcode.calibration import collect_pattern, tour
+
+    poses = collect_pattern(options)
+    status = await client.call("status")
+    if status["state"] != "idle":
+        raise _Usage(f"the machine is {status['state']}"
+                     + (f" with job {status['job']['name']} loaded" if status["job"] else "")
+                     + ": collect --pattern moves it, so it starts from idle (stop the job, or clear)")
+    feed = 60.0 * (options.calibration.collect_speed_mm_s or options.max_speed_mm_s)
+    origin = np.array(options.origin_mm)
+    samples: list[dict[str, Any]] = []
+    order = tour(poses, np.array(options.home_mm))
+    for step, k in enumerate(order):
+        name = f"pose{k + 1}"
+        out.print(f"[{step + 1}/{len(order)}] {name} at {', '.join(f'{v:.0f}' for v in poses[k])} mm")
+        await _move_to(client, poses[k] - origin, feed, f"calibrate {name}")
+        await client.call("calibrate.tension")
+        try:
+            samples.append(await _sample(client, name, out))
+        finally:
+            await client.call("calibrate.release")
+        _write_samples(path, list(options.cables), samples)
+    return samples
+
+
+async def _collect_manual(client: Client, options: Any, out: Console, path: str) -> list[dict[str, Any]]:
+    from tether.planners.gcode.calibration import minimum_samples
+
+    await client.call("calibrate.tension")
+    out.print(f"every cable is held at {options.calibration.tension_n:g} N: move the effector by hand through the "
+              "volume; at each pose hold it still and press Enter to read it, q then Enter to finish")
+    samples: list[dict[str, Any]] = []
+    while True:
+        line = await asyncio.to_thread(sys.stdin.readline)
+        if not line or line.strip().lower() == "q":
+            break
+        samples.append(await _sample(client, f"pose{len(samples) + 1}", out))
+        _write_samples(path, list(options.cables), samples)
+    await client.call("calibrate.release")
+    fewest = minimum_samples(len(options.cables), options.calibration.fit_scale)
+    if len(samples) < fewest:
+        out.print(f"only {len(samples)} poses: solve needs at least {fewest} (20 spread through the volume are "
+                  "plenty)")
+    return samples
+
+
+async def _collect(client: Client, args: argparse.Namespace, out: Console) -> int:
+    try:
+        _, options = _options(args.config)
+        collect = _collect_manual if args.manual else _collect_pattern
+        try:
+            samples = await collect(client, options, out, args.out)
+        except BaseException:
+            with contextlib.suppress(Exception):  # never leave the cables pulling: release, whatever went wrong
+                await client.call("calibrate.release")
+            raise
+    except (_Usage, _Stopped) as exc:
+        Console(stderr=True, markup=False).print(Text.assemble(("error: ", "bold red"), str(exc)), soft_wrap=True)
+        return EXIT_USAGE if isinstance(exc, _Usage) else EXIT_ERROR
+    out.print(f"wrote {len(samples)} samples to {args.out}: `tetherctl calibrate solve {args.out} --config "
+              f"{args.config}` fits them", soft_wrap=True)
     return EXIT_OK
 
 
@@ -214,6 +321,13 @@ def _guarded(run: Any) -> Any:
 def register(command: CommandFactory) -> None:
     group = command_group(command("calibrate"), "calibrate_command")
     pattern = group("pattern", "the poses to read the encoders at, within the build volume", offline=_guarded(_pattern))
+    collect = group("collect", "read the encoders at still poses through a running tetherd, the cables held at "
+                    "the calibration tension: the machine moves through the pattern, or --manual", run=_collect)
+    collect.add_argument("--out", metavar="SAMPLES", required=True, help="the samples file to write (JSON), for solve")
+    mode = collect.add_mutually_exclusive_group()
+    mode.add_argument("--pattern", action="store_true", help="move through the pattern's poses (the default)")
+    mode.add_argument("--manual", action="store_true", help="hold the cables tight while the effector is moved by "
+                      "hand: Enter reads each still pose, q finishes")
     solve = group("solve", "fit anchors and zero offsets to the readings in SAMPLES (JSON); exit 1 when a cable "
                   "does not fit", offline=_guarded(_solve))
     solve.add_argument("samples", metavar="SAMPLES")
@@ -223,5 +337,5 @@ def register(command: CommandFactory) -> None:
     apply.add_argument("result", metavar="RESULT")
     apply.add_argument("--dry-run", action="store_true", help="show and check the change, write nothing")
     apply.add_argument("--no-reload", action="store_true", help="do not ask a running tetherd to reload")
-    for sub in (pattern, solve, apply):
+    for sub in (pattern, collect, solve, apply):
         sub.add_argument("--config", metavar="SETTINGS", required=True, help="the machine's settings file")

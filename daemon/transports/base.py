@@ -145,6 +145,12 @@ class Transport(ABC):
         ``settings`` is the whole machine, for simulators that model more than the link (the servos' physics)."""
         return None
 
+    @classmethod
+    def simulated_device(cls, axis: AxisSettings) -> dict[str, Any]:
+        """What of an axis' settings its simulated device is built from: a change to anything here starts a new
+        simulator at a reload, a change elsewhere keeps the running one (with the state its devices are in)."""
+        return axis.model_dump(mode="json")
+
     async def recover(self) -> None:
         """After ``clear``: bring a faulted or e-stopped link back. Default: close, then open again."""
         await self.close()

@@ -18,13 +18,13 @@ import math
 import socket
 import time
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import can
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from tether.daemon.settings import Settings
+from tether.daemon.settings import AxisSettings, Settings
 from tether.daemon.sim.truth_options import TruthOptions
 from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import (
@@ -511,6 +511,12 @@ class OdriveCanTransport(Transport):
         feedback = len(self.nodes) * cs.cyclic_frames_per_s(self.opts.heartbeat_period_s, self.opts.encoder_period_s)
         return WireBudget(cs.max_rate_hz(self.opts.bitrate, len(self.nodes), feedback),
                           cs.budget_detail(self.opts.bitrate, len(self.nodes), feedback))
+
+    @classmethod
+    def simulated_device(cls, axis: AxisSettings) -> dict[str, Any]:
+        """The simulated boards count turns: a new unit map or home of the same axes (``calibrate apply``) is the
+        same winches read otherwise, so the simulator (its true machine, where its motors are) carries on."""
+        return axis.model_dump(mode="json", exclude={"turns_at_zero", "turns_per_mm", "home_mm"})
 
     @classmethod
     def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding],

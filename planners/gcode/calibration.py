@@ -293,6 +293,32 @@ def pattern(geometry: CableGeometry, low_mm: FloatArray, high_mm: FloatArray, co
     return poses
 
 
+def tour(poses_mm: FloatArray, start_mm: FloatArray) -> list[int]:
+    """An order to visit ``poses_mm`` (k, 3) in from ``start_mm`` with little travel: nearest neighbour, then 2-opt
+    (reversing any stretch that shortens the open path) until nothing improves. The pattern's own order (bottom to
+    top) zigzags across the volume: a third longer on printer9."""
+    points = np.vstack([start_mm[None, :], poses_mm])
+    gap = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
+    order = [0]
+    left = set(range(1, len(points)))
+    while left:
+        nearest = min(left, key=lambda k: (gap[order[-1], k], k))
+        order.append(nearest)
+        left.remove(nearest)
+    improved = True
+    while improved:
+        improved = False
+        for i in range(1, len(order) - 1):
+            for j in range(i + 1, len(order)):
+                after = order[j + 1] if j + 1 < len(order) else None
+                old = gap[order[i - 1], order[i]] + (gap[order[j], after] if after is not None else 0.0)
+                new = gap[order[i - 1], order[j]] + (gap[order[i], after] if after is not None else 0.0)
+                if new < old - 1e-9:
+                    order[i:j + 1] = order[i:j + 1][::-1]
+                    improved = True
+    return [k - 1 for k in order[1:]]
+
+
 def minimum_samples(cables: int, fit_scale: bool = False) -> int:
     """The fewest poses whose readings outnumber the unknowns (less the gauge's)."""
     per_cable = 5 if fit_scale else 4
