@@ -558,7 +558,7 @@ class Service:
             transports=[m.TransportStatus.model_validate(t) for t in snap.transports],
             settings=m.SettingsStatus(source=self.source, loaded_at=self.loaded_at, last_error=self.last_error),
             planner={"kind": self.settings.planner.kind, "loading": self.loading, **snap.planner},
-            uptime_s=time.monotonic() - self.started,
+            uptime_s=time.monotonic() - self.started, tension_n=snap.tension_n,
             interrupted=self.interrupted_error or (
                 f"{self.interrupted['job']['name']} at line {self.interrupted['planner'].get('line', '?')}"
                 if self.interrupted else None))
