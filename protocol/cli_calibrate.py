@@ -113,7 +113,7 @@ def _write_samples(path: str, cables: list[str], samples: list[dict[str, Any]]) 
     os.replace(tmp, target)
 
 
-async def _move_to(client: Client, gcode_mm: np.ndarray, feed_mm_min: float, name: str) -> None:
+async def move_to(client: Client, gcode_mm: np.ndarray, feed_mm_min: float, name: str) -> None:
     """One small job through the planner and the limits layer: a straight move to ``gcode_mm`` (G-code frame)."""
     x, y, z = (f"{v:.3f}" for v in gcode_mm)
     await client.call("load", {"program": f"G21\nG90\nG1 X{x} Y{y} Z{z} F{feed_mm_min:.0f}\n", "name": name})
@@ -154,7 +154,7 @@ async def _collect_pattern(client: Client, options: Any, out: Console, path: str
     for step, k in enumerate(order):
         name = f"pose{k + 1}"
         out.print(f"[{step + 1}/{len(order)}] {name} at {', '.join(f'{v:.0f}' for v in poses[k])} mm")
-        await _move_to(client, poses[k] - origin, feed, f"calibrate {name}")
+        await move_to(client, poses[k] - origin, feed, f"calibrate {name}")
         await client.call("calibrate.tension")
         try:
             samples.append(await _sample(client, name, out))
