@@ -38,6 +38,7 @@ from tether.daemon.simulator_process import SimulatorProcess
 from tether.daemon.simulators import SIM_METHODS, FaultsResult, InjectParams, InjectResult, SimStateResult
 from tether.daemon.snapshot import JobView, Snapshot
 from tether.daemon.state import TRANSITIONS, Event, IllegalTransition, State
+from tether.daemon.tension import TAKE_UP_S
 from tether.daemon.worker import PreflightCancelled, PreflightWorker
 from tether.planners.base import JobError, JobSource, Planner
 from tether.protocol import messages as m
@@ -94,6 +95,8 @@ class Service:
         self.watchdog = Watchdog(self.notifier, watchdog_interval_ns())
         self._notified_state: State | None = None
         self._schema_cache: tuple[dict[str, Route], m.SchemaResult] | None = None
+        #: Calibration: when the cables were last put in torque mode (monotonic s); a sample reads from TAKE_UP_S on.
+        self._tensioned_at_s = -math.inf
         self._status_cache: tuple[Snapshot, int, m.StatusResult] | None = None
         self._soft_version = 0  # bumped by anything status shows that the snapshot does not carry
         self.klippy: KlippyEndpoint | None = None  # Klipper's API socket, for Moonraker (settings [klippy])
@@ -735,6 +738,7 @@ class Service:
         tension_n = params.tension_n or options.calibration.tension_n
         cables = list(options.cables)
         transports = await self._core_call("tension", cables, tension_n, options.calibration.max_speed_mm_s)
+        self._tensioned_at_s = time.monotonic()
         log.info("calibration: %d cables at %g N", len(cables), tension_n)
         return m.CalibrateTensionResult(cables=cables, tension_n=tension_n, transports=transports)
 
@@ -744,7 +748,9 @@ class Service:
 
     async def _calibrate_sample(self, params: BaseModel, conn: Connection) -> m.CalibrateSampleResult:
         """Follow the snapshots until every cable's average over the first half of the window and over the second
-        agree within still_mm; the readings are the window's mean (the encoders' noise averages out)."""
+        agree within still_mm; the readings are the window's mean (the encoders' noise averages out). Readings from
+        the winches' take-up of slack (TAKE_UP_S after tensioning) are left out: a few of them from before a small
+        jump pass the halves' test and pull the mean by hundredths of a mm, which the fit turns into tenths."""
         assert isinstance(params, m.CalibrateSampleParams)
         options = self._calibration()
         settle_s = params.settle_s or options.calibration.settle_s
@@ -760,7 +766,7 @@ class Service:
             if snap.tension_n is None:
                 why = f": {snap.state.value}, {snap.reason}" if snap.reason else ""
                 raise RpcError(ErrorCode.FAULT, f"the cables are not tensioned{why}")
-            if snap.tick != last_tick:
+            if snap.tick != last_tick and snap.t >= self._tensioned_at_s + TAKE_UP_S:
                 last_tick = snap.tick
                 readings = [snap.feedback_position[i] for i in index]
                 if any(r is None for r in readings):

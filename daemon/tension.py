@@ -20,7 +20,7 @@ from tether.planners.base import AxisSpec, Feedback, FloatArray
 #: Speeds are measured over at least this long: one tick's difference of two noisy estimates would be mostly noise.
 SPEED_WINDOW_S = 0.05
 #: The winches take up their cables' slack as torque mode begins (a jump of the zero errors' size, quickly): the
-#: speed bound applies from this long after, the limits throughout.
+#: speed bound applies from this long after, the limits throughout, and calibrate.sample reads from then on.
 TAKE_UP_S = 0.5
 
 
