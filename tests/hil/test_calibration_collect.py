@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from tests.e2e_util import REPO, run, until
+from tests.e2e_util import REPO, clear_when_at_rest, run, until
 from tests.gcode_util import ORIGIN
 from tests.hil.conftest import StartHil
 from tests.test_calibration import STIFFNESS, perturbed_truth
@@ -37,13 +37,16 @@ pytestmark = [pytest.mark.slow, pytest.mark.hil]
 PRINTER9_CAN = REPO / "examples" / "printer9-can.toml"
 #: The printed square's corners, G-code frame (the square of tests/gcode_util.py, 10 mm below the effector's home).
 CORNERS = [(100.0, 100.0, 690.0), (150.0, 100.0, 690.0), (150.0, 150.0, 690.0), (100.0, 150.0, 690.0)]
-SEED = 7
+#: The true machine's draw: anchors 25-50 mm off, zeros up to 30 mm. Seed 7 (tests/test_calibration.py's) puts the
+#: square's corners only 9.9-11.3 mm off with flex compensation on; 8 puts them 15-18 mm off.
+SEED = 8
 #: The effector's speed limit in these tests (mm/s): the planner's, and the square's moves between its corners.
 EFFECTOR_SPEED_MM_S = 760.0
 
 
 def settings_text(truth: dict[str, Any] | None) -> str:
-    """printer9-can with the cables' stiffness known (so the fit takes the stretch at the collect tension off), and
+    """printer9-can with the cables' stiffness known (so the fit takes the stretch at the collect tension off, and
+    flex compensation takes it off the print), and
     a collect that fits the test's time: the pattern over the central half of the build volume (the full volume is
     15 m of travel), a 0.8 s still window: 80 readings averaged per pose take the 0.05 mm noise down to 0.006 mm,
     which the fit turns into zeros about 0.3 mm off (0.009 mm, 30 readings, gave up to 0.52). Edited as text, as
@@ -57,7 +60,10 @@ def settings_text(truth: dict[str, Any] | None) -> str:
     # heartbeats likewise: a gap of 0.33 s was seen as the nine winches went to torque mode on a busy host, so
     # five periods are allowed, not three.
     text = text.replace("missed_heartbeats = 3\n", "missed_heartbeats = 5\nloss_window_s = 5.0\nmax_frame_loss = 0.3\n")
-    text = text.replace("tension_max_n = 2500.0\n", f"tension_max_n = 2500.0\nstiffness_n_per_mm_m = {STIFFNESS}\n")
+    # Flex compensation on: the corners then show what calibration leaves, not also the 0.3-0.4 mm that the cables'
+    # stretch under the effector's weight costs without it (docs/machines/calibration.md).
+    text = text.replace("tension_max_n = 2500.0\n", f"tension_max_n = 2500.0\nstiffness_n_per_mm_m = {STIFFNESS}\n"
+                        "flex_compensation = true\n")
     # The tour between poses is 7.3 m, 2.6 m of it up and down: at printer9's 50 mm/s in z it takes a minute. Here
     # the winches are twice as fast (800 mm/s, 6000 mm/s²) and the effector about as fast as a cable, in z too.
     text = text.replace("max_speed_mm_s = 400.0\nmax_accel_mm_s2 = 3000.0\n",
@@ -188,7 +194,7 @@ def test_through_tetherd_collect_is_refused_during_a_job_and_estop_cuts_the_pull
             with pytest.raises(RpcError, match="cannot tension the cables while estop"):
                 await client.call("calibrate.tension")
             assert winch_modes(await client.call("sim.state")) == {"IDLE/torque"}
-            await client.call("clear")
+            await clear_when_at_rest(client)
             await until(lambda: client.call("sim.state"),
                         lambda s: winch_modes(s) == {"CLOSED_LOOP_CONTROL/position"}, timeout=5.0,
                         what="position control after clear")
