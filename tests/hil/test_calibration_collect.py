@@ -46,11 +46,11 @@ EFFECTOR_SPEED_MM_S = 760.0
 
 def settings_text(truth: dict[str, Any] | None) -> str:
     """printer9-can with the cables' stiffness known (so the fit takes the stretch at the collect tension off, and
-    flex compensation takes it off the print), and
-    a collect that fits the test's time: the pattern over the central half of the build volume (the full volume is
-    15 m of travel), a 0.8 s still window: 80 readings averaged per pose take the 0.05 mm noise down to 0.006 mm,
-    which the fit turns into zeros about 0.3 mm off (0.009 mm, 30 readings, gave up to 0.52). Edited as text, as
-    an operator's file is: ``apply`` edits it in place. The loop runs at 100 Hz: the simulators' SLCAN link then
+    flex compensation takes it off the print), and a collect that fits the test's time: the pattern over the
+    central half of the build volume (the full volume is 15 m of travel) and the default 1 s still window: 100
+    readings averaged per pose take the 0.05 mm noise down to 0.005 mm, which the fit turns into zeros up to about
+    0.35 mm off (30 readings gave up to 0.52, 80 up to 0.40 in 20 draws of the noise). Edited as text, as an
+    operator's file is: ``apply`` edits it in place. The loop runs at 100 Hz: the simulators' SLCAN link then
     carries 1900 frames a second, not 3200, which a host busy with make test's other process keeps up with."""
     text = PRINTER9_CAN.read_text(encoding="utf-8")
     text = text.replace("rate_hz = 250", "rate_hz = 100")
@@ -73,7 +73,7 @@ def settings_text(truth: dict[str, Any] | None) -> str:
                         f"max_speed_mm_s = {v}\nmax_accel_mm_s2 = 4000.0\n"
                         f"axis_max_speed_mm_s = {{ x = {v}, y = {v}, z = {v}, e = 120.0 }}\n"
                         "axis_max_accel_mm_s2 = { x = 4000.0, y = 4000.0, z = 4000.0, e = 10000.0 }\n")
-    text += "\n[planner.options.calibration]\npattern_share = 0.5\nsettle_s = 0.8\n"
+    text += "\n[planner.options.calibration]\npattern_share = 0.5\n"
     if truth is not None:
         text += "\n" + tomli_w.dumps({"transports": {"winches": {"options": {"truth": truth}}}})
     return text
