@@ -241,13 +241,20 @@ def test_the_motors_follow_and_feedback_comes_back_in_mm(raw_socket: bool) -> No
 
 
 @BUSES
-def test_close_sets_every_node_idle(raw_socket: bool) -> None:
+def test_close_sets_every_node_idle_without_faulting_the_link(raw_socket: bool) -> None:
     async def body() -> None:
         async with rig([0, 7], raw_socket=raw_socket) as r:
-            await r.transport.close()
+            states: list[LinkState] = []
+            closing = asyncio.ensure_future(r.transport.close())
+            while not closing.done():  # what a machine still ticking it meanwhile (a reload's rebuild) sees
+                states.append(r.transport.state)
+                await asyncio.sleep(0.001)
+            await closing
             idle = [d.node for d in r.probe.decoded("Set_Axis_State") if d.signals["Axis_Requested_State"] == 1]
             assert idle == [0, 7]
             assert [n.state for n in r.simulator.nodes] == [cs.AxisState.IDLE] * 2
+            # The idle heartbeats close waits for are what it asked for, not a node that left closed loop.
+            assert LinkState.FAULTED not in states and r.transport.reason is None
             assert r.transport.state is LinkState.CLOSED
 
     run(body())

@@ -147,6 +147,7 @@ class OdriveCanTransport(Transport):
         self._setpoints_due = False
         self._flush_scheduled = False
         self.estopped = False
+        self._closing = False  # close has set the nodes idle: their idle heartbeats are what it asked for
         self._reset_watch()
 
     @property
@@ -193,7 +194,7 @@ class OdriveCanTransport(Transport):
         return can.Bus(interface=self.opts.interface, channel=self.opts.channel, bitrate=self.opts.bitrate)
 
     async def open(self) -> None:
-        self.state, self.reason, self.estopped = LinkState.OPENING, None, False
+        self.state, self.reason, self.estopped, self._closing = LinkState.OPENING, None, False, False
         self._loop = asyncio.get_running_loop()
         self._setpoints_due = False
         self._reset_watch()
@@ -283,7 +284,7 @@ class OdriveCanTransport(Transport):
 
     async def close(self) -> None:
         if self.bus is not None and self.state is not LinkState.CLOSED:
-            self._setpoints_due = False
+            self._setpoints_due, self._closing = False, True
             for node in self.nodes:
                 self._send(cs.can_id(node, cs.Cmd.SET_AXIS_STATE), cs.encode_axis_state(cs.AxisState.IDLE))
             await self._wait_idle(time.time())
@@ -469,7 +470,7 @@ class OdriveCanTransport(Transport):
         hb = cs.decode_heartbeat(data)
         self.heartbeats[i], self.heartbeat_ts[i] = hb, stamp
         self.newest_ts = max(self.newest_ts, stamp)
-        if self.state is not LinkState.ACTIVE or self.estopped:
+        if self.state is not LinkState.ACTIVE or self.estopped or self._closing:
             return
         if hb.faulty:
             self._fail(f"{self.name}: {self.describe_node(i)} reports {hb.describe()}")
