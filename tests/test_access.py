@@ -72,7 +72,8 @@ def test_users_and_groups_by_name_or_number() -> None:
 
 
 def test_every_method_names_its_access_and_read_cannot_move_anything() -> None:
-    moving = {"load", "start", "pause", "resume", "reverse", "stop", "estop", "clear", "set", "reload"}
+    moving = {"load", "start", "pause", "resume", "reverse", "stop", "estop", "clear", "set", "reload",
+              "calibrate.tension", "calibrate.release"}  # the cables pulled in torque mode, and let go
     for name, spec in METHODS.items():
         assert allows("control", spec.access)
         assert allows("read", spec.access) == (name not in moving), name

@@ -469,8 +469,9 @@ def test_the_klippy_socket_keeps_tethers_access_rules(box: Sandbox) -> None:
 # ----- robustness (these restart processes: last) --------------------------------------------------------------
 
 
-def _pings(box: Sandbox, seconds: float) -> tuple[list[float], int, int]:
-    """tether's own socket answering ping for ``seconds``: latencies, and the loop's (ticks, late ticks) then."""
+def _pings(box: Sandbox, seconds: float) -> tuple[list[float], int, int, int]:
+    """tether's own socket answering ping for ``seconds``: latencies, and the loop's (ticks, late ticks, skipped
+    ticks) then."""
     before = tether(box)["loop"]
     latencies = []
     end = time.monotonic() + seconds
@@ -481,7 +482,8 @@ def _pings(box: Sandbox, seconds: float) -> tuple[list[float], int, int]:
         assert "result" in reply, reply
         time.sleep(0.02)
     after = tether(box)["loop"]
-    return latencies, after["ticks"] - before["ticks"], after["late_ticks"] - before["late_ticks"]
+    return (latencies, after["ticks"] - before["ticks"], after["late_ticks"] - before["late_ticks"],
+            after["skipped_ticks"] - before["skipped_ticks"])
 
 
 _FLOOD = """
@@ -510,27 +512,30 @@ def test_a_client_flood_through_moonraker_leaves_tethers_socket_and_loop_alone(b
     # Both phases while benchy prints (the loop at its full rate, the planner busy), the baseline just before.
     box.post(f"/printer/print/start?filename={benchy(box)}")
     box.wait("printing", lambda: tether(box)["state"], lambda s: s == "running")
-    baseline, base_ticks, base_late = _pings(box, 2.0)
+    baseline, base_ticks, base_late, base_skipped = _pings(box, 2.0)
 
     # The flood comes from a process of its own at nice 19: the clients of a printer's Moonraker are other
     # computers, and in this process it would share the GIL with the pings that measure tetherd.
     flood = subprocess.Popen(["nice", "-n", "19", sys.executable, "-c", _FLOOD, box.url, "4.0"],
                              stdout=subprocess.PIPE, text=True)
     time.sleep(0.5)
-    loaded, ticks, late = _pings(box, 3.0)
+    loaded, ticks, late, skipped = _pings(box, 3.0)
     out, _ = flood.communicate(timeout=30)
     requests = int(out.strip() or 0)
     assert tether(box)["state"] == "running"
     idle(box)
     assert requests > 50, f"the flood sent only {requests} requests"
     # Ratios against the baseline measured just before: tether answers its own socket about as fast, and its loop
-    # keeps time (its share of late ticks does not grow by more than a few percent).
+    # keeps time: it skips no more deadlines than before (a loop the flood stalled skips most of them), and its
+    # share of late ticks grows by a tenth at most (a late tick is a wake-up a millisecond late, which any busy
+    # process on the other core brings: Moonraker serving the flood at nice 0, make test's other pytest process).
     figures = (f"{requests} requests; ping median {statistics.median(baseline) * 1e3:.2f} ms before, "
                f"{statistics.median(loaded) * 1e3:.2f} ms during; late ticks {base_late}/{base_ticks} before, "
-               f"{late}/{ticks} during")
+               f"{late}/{ticks} during; skipped {base_skipped} before, {skipped} during")
     print(figures)
     assert statistics.median(loaded) < 10 * statistics.median(baseline), figures
-    assert late / max(ticks, 1) <= base_late / max(base_ticks, 1) + 0.05, figures
+    assert skipped / max(ticks, 1) <= base_skipped / max(base_ticks, 1) + 0.02, figures
+    assert late / max(ticks, 1) <= base_late / max(base_ticks, 1) + 0.10, figures
 
 
 async def _jog(box: Sandbox, script: str) -> None:

@@ -29,8 +29,9 @@ from tests.fuzz.sender import fuzz
 from tests.peer_util import NOBODY, Child, shared_socket_dir
 
 #: Overruns during the fuzz may exceed the baseline's by this share of ticks: the fuzzing client shares the
-#: machine's two cores with the daemon, as a busy UI on the same host would.
-OVERRUN_MARGIN = 0.02
+#: machine's two cores with the daemon, as a busy UI on the same host would, and most overruns are late wake-ups
+#: (a millisecond late) that any busy process brings; a loop the fuzz stalled overruns most of its ticks.
+OVERRUN_MARGIN = 0.05
 #: How far a job's last setpoint may be from its program's last waypoint (mm).
 SETPOINT_TOLERANCE_MM = 1e-6
 JOB_TIMEOUT_S = 60.0
