@@ -45,7 +45,7 @@ def axis_spec(settings: Settings) -> AxisSpec:
         kinds=tuple(axis.kind for axis in settings.axes.values()))
 
 
-#: Share of a tick period the planner may spend reading ahead after each tick.
+#: Share of a tick period (at the loop's full rate) the planner may spend reading ahead after each tick.
 PUMP_SHARE = 0.25
 
 
@@ -175,7 +175,10 @@ class Machine:
             for slot in self.slots:
                 slot.transport.write(out[slot.indices], self.limiter.velocity[slot.indices], dt)
         if self.planner.job is not None:
-            self._pump(PUMP_SHARE * dt)
+            # A share of the full rate's period, not of this tick's: a loop resting at 10 Hz with a job ready
+            # read ahead for 25 ms after each tick, and a start that woke it waited out the last of those reads
+            # (2-4 skipped ticks at every job's start).
+            self._pump(PUMP_SHARE / self.rate_hz)
 
     def _watch_tension(self, dt_s: float) -> None:
         """While the cables pull: the setpoints follow the encoders; feedback past a limit, or too fast, or any

@@ -59,7 +59,7 @@ PREPARE_SAMPLE_HZ = 50.0
 #: Segments read at a time between ticks (a few hundred microseconds of parsing).
 RUNTIME_BATCH_SEGMENTS = 64
 #: How long begin reads ahead (it runs between two ticks in the core, which at 250 Hz leave under 4 ms): pump reads on.
-BEGIN_READ_S = 0.003
+BEGIN_READ_S = 0.001
 #: Share of each axis' limits used to bring the axes back onto the path after a fault or before a resume.
 APPROACH_SHARE = 0.1
 #: Share of the effector's limits for the way back onto the path after a restart (up, over, down).
