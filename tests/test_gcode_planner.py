@@ -54,6 +54,24 @@ def test_a_job_runs_to_its_end_on_the_path_within_the_limits() -> None:
     assert written[9] == pytest.approx(8.0)
 
 
+def test_a_job_begun_past_its_read_deadline_still_starts_on_its_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A core preempted through all of begin's read budget (a busy host) reads the path's first segment anyway:
+    the job runs from the start of its path to its end (it faulted with "index 0 is out of bounds" at a Benchy's
+    start through Moonraker under load)."""
+    from tether.planners.gcode import planner
+
+    monkeypatch.setattr(planner, "BEGIN_READ_S", -1.0)
+    driver = new_driver()
+    rec = Recorder(driver)
+    run_job(driver)
+    m = driver.machine
+    assert m.state.state is State.IDLE and m.state.reason is None
+    geometry = rec.planner._geometry
+    fk = np.array([geometry.position_of(q[:9], HOME) for q in np.array(rec.requested)[::10]])
+    assert distance_to_path(fk, square_path()).max() < 0.05
+    assert m.limiter.position[9] == pytest.approx(8.0)
+
+
 def test_windows_are_planned_between_ticks_and_the_path_is_kept(monkeypatch: pytest.MonkeyPatch) -> None:
     """A window of 16 segments on a job of about 60: each next window is planned in the slack after a tick, not
     inside it (a re-plan costs about 1 ms of a 4 ms tick), and the path and the limits are the same."""

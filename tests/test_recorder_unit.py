@@ -71,14 +71,21 @@ def test_a_full_disk_drops_snapshots_says_so_and_recording_resumes_when_it_can(
     assert recorder.disk_dropped > 0
     assert "cannot write" in caplog.text and "No space left" in caplog.text
     full["on"] = False
-    for tick in range(20, 60):
+    tick, seen_again = 20, None
+    deadline = time.monotonic() + 5
+    while (seen_again is None or tick < seen_again + 20) and time.monotonic() < deadline:
         recorder.offer(snap(tick))
+        if seen_again is None and any(tmp_path.glob("*.mcap")):  # the retry found room: a file is open
+            seen_again = tick
+        tick += 1
         time.sleep(0.01)
     recorder.close()
-    assert "recording again" in caplog.text
+    assert seen_again is not None and "recording again" in caplog.text, "no recording once the disk had room"
     [entry] = recordings.listing(tmp_path)
     ticks = [b["tick"] for _, _, b in recordings.read_file(entry.path, {"/joint_states"}).messages]
-    assert ticks == list(range(ticks[0], 60)) and ticks[0] > 20 - 1
+    # The first snapshots, offered to a full disk, are not in the file; from the retry that found room on, every
+    # one is, in order.
+    assert ticks == list(range(ticks[0], tick)) and 0 < ticks[0] <= seen_again
 
 
 def test_a_job_gets_its_own_file_and_the_buffer_rotates_and_is_pruned(tmp_path: Path) -> None:

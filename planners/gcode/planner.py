@@ -402,12 +402,14 @@ class GcodePlanner(Planner):
         self._join(position, None if self._travel is None else self._travel.point()[:3])
 
     def _read(self, deadline: float) -> None:
-        """Read and build segments until the store is far enough ahead of the cursor, or ``deadline``."""
+        """Read and build segments until the store is far enough ahead of the cursor, or ``deadline``; whatever
+        the deadline, until the store holds the path's first segment (the cursor's place is known from it: a core
+        preempted past begin's deadline would otherwise start a job with no path)."""
         if self._batches is None or self._store.complete:
             return
         wanted = self._runner.cursor.index + READ_AHEAD_WINDOWS * self._opts.lookahead_segments
         try:
-            while self._store.count < wanted and time.perf_counter() < deadline:
+            while self._store.count == 0 or (self._store.count < wanted and time.perf_counter() < deadline):
                 segments, marks = next(self._batches)
                 self._store.append(segments, marks)
         except StopIteration:
