@@ -59,7 +59,7 @@ def test_the_core_runs_ahead_of_the_soft_side_and_the_preflight_behind_it(tether
     assert nice_of(daemon.child("tether.daemon.simulator_process")) == -5
     worker = daemon.child(WORKER)  # started after READY: it renices itself once its imports are done
     deadline = time.monotonic() + 20.0
-    while nice_of(worker) != 10 and time.monotonic() < deadline:
+    while nice_of(worker) != 5 and time.monotonic() < deadline:
         time.sleep(0.05)
     assert nice_of(worker) == 5
 
