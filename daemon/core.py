@@ -181,6 +181,16 @@ class Core:
                     log.exception("sampling topic %s", name)
         return samples
 
+    def _warm_topics(self) -> None:
+        """Sample each planner topic once before the first deadline: a library's first use can take milliseconds
+        (numpy's first linear solve, 12 ms with memory locked by the realtime option), which a subscriber's first
+        sample would otherwise spend in the slack of an early tick."""
+        for name, sample in self.machine.planner.topics().items():
+            try:
+                sample()
+            except Exception:  # the sampler's own failure shows (logged) when a subscriber asks for it
+                log.debug("warming topic %s", name, exc_info=True)
+
     def snapshot(self, info: TickInfo | None, now: float, samples: dict[str, dict[str, Any]]) -> Snapshot:
         """The machine now: after a tick (``info``), or as a command left it (figures refreshed too)."""
         if info is None:
@@ -188,22 +198,28 @@ class Core:
         machine = self.machine
         planner = machine.planner
         job = planner.job
-        if job is not self._job_of:
-            self._job_of = job
-            # The duration as planned from where the axes are (begin), which the preflight could not know.
-            self._job = None if job is None else JobView(next(self._job_ids), job.name, getattr(job, "path", None),
-                                                          planner.progress()[1], job.summary())
         return Snapshot(
             tick=machine.tick_index, t=now, started_ns=info.started_ns if info else self._last_started_ns,
             state=machine.state.state, reason=machine.state.reason, idle=machine.idle,
             at_rest=machine.limiter.at_rest, position=machine.limiter.position.tolist(),
             velocity=machine.limiter.velocity.tolist(), feedback_position=nan_to_none(machine.feedback.position),
-            feedback_velocity=nan_to_none(machine.feedback.velocity), job=self._job,
+            feedback_velocity=nan_to_none(machine.feedback.velocity), job=self._job_view(),
             progress=planner.progress() if job is not None else (0.0, 0.0, 0.0),
             speed_factor=planner.speed_factor, planner=planner.snapshot(), loop=self._loop_figures,
             transports=self._transport_figures, rate_hz=machine.rate_hz, dropped=self._dropped, samples=samples,
             requested=None if machine.requested is None or info is None else machine.requested.tolist(),
             tension_n=None if machine.tensioned is None else machine.tensioned.tension_n)
+
+    def _job_view(self) -> JobView | None:
+        """The job as clients see it, made once per job."""
+        planner = self.machine.planner
+        job = planner.job
+        if job is not self._job_of:
+            self._job_of = job
+            # The duration as planned from where the axes are (begin), which the preflight could not know.
+            self._job = None if job is None else JobView(next(self._job_ids), job.name, getattr(job, "path", None),
+                                                          planner.progress()[1], job.summary())
+        return self._job
 
     # ----- commands --------------------------------------------------------------------------------------------
 
@@ -310,7 +326,7 @@ class Core:
             machine.begin(job)
         except JobError as exc:
             raise job_error(exc) from None
-        view = self.snapshot(None, time.monotonic(), {}).job
+        view = self._job_view()  # the snapshot before the reply carries it too: not built twice
         assert view is not None
         return view
 
@@ -420,6 +436,7 @@ class Core:
         gc.collect()
         gc.freeze()
         await self.machine.open(keep_going=True)  # a device that is not ready: up in fault, `clear` retries
+        self._warm_topics()
         loop_task = asyncio.get_running_loop().create_task(self.loop.run(), name="motion-loop")
         serve_task = asyncio.get_running_loop().create_task(self.serve(), name="commands")
         self.channel.send(("ready", self.snapshot(None, time.monotonic(), {})))

@@ -54,20 +54,27 @@ def test_a_job_runs_to_its_end_on_the_path_within_the_limits() -> None:
     assert written[9] == pytest.approx(8.0)
 
 
-def test_a_job_begun_past_its_read_deadline_still_starts_on_its_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A core preempted through all of begin's read budget (a busy host) reads the path's first segment anyway:
-    the job runs from the start of its path to its end (it faulted with "index 0 is out of bounds" at a Benchy's
-    start through Moonraker under load)."""
-    from tether.planners.gcode import planner
-
-    monkeypatch.setattr(planner, "BEGIN_READ_S", -1.0)
+def test_begin_reads_nothing_and_the_job_starts_on_its_path_once_pump_has_read_it() -> None:
+    """begin runs between two ticks in the real-time core: it reads no line of the program (the first lines of a
+    slicer's file took 2-4 ms there, a skipped tick at every job's start); the job holds at its start until the
+    read-ahead after the next tick has its first segment, then runs from the start of its path to its end."""
     driver = new_driver()
     rec = Recorder(driver)
-    run_job(driver)
+    driver.load(SQUARE)
+    planner = rec.planner
+    assert planner._store.count == 0
     m = driver.machine
+    m.fire(Event.START)
+    driver.tick()
+    assert planner._store.count > 0
+    # The path starts where the job held: the first segment's start is the origin the cursor stood on.
+    np.testing.assert_allclose(planner._store.row(0).start[0], planner._store.origin, atol=1e-9)
+    for _ in range(20000):
+        driver.tick()
+        if m.state.state is not State.RUNNING:
+            break
     assert m.state.state is State.IDLE and m.state.reason is None
-    geometry = rec.planner._geometry
-    fk = np.array([geometry.position_of(q[:9], HOME) for q in np.array(rec.requested)[::10]])
+    fk = np.array([planner._geometry.position_of(q[:9], HOME) for q in np.array(rec.requested)[::10]])
     assert distance_to_path(fk, square_path()).max() < 0.05
     assert m.limiter.position[9] == pytest.approx(8.0)
 

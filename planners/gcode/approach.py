@@ -37,7 +37,7 @@ def approach_points(here: FloatArray, target: FloatArray, top_z_mm: float, clear
 def approach_store(points: FloatArray, speed_mm_s: float, accel_mm_s2: float) -> PathStore:
     """A complete path store of the legs between ``points`` (two or more), each from rest to rest; its E column
     stays 0 (the extruder holds while the nozzle travels)."""
-    store = PathStore()
+    store = PathStore(np.array([*points[0], 0.0]))
     if len(points) >= 2:
         n = len(points) - 1
         start = np.column_stack((points[:-1], np.zeros(n)))

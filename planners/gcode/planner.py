@@ -58,8 +58,6 @@ READ_AHEAD_WINDOWS = 4
 PREPARE_SAMPLE_HZ = 50.0
 #: Segments read at a time between ticks (a few hundred microseconds of parsing).
 RUNTIME_BATCH_SEGMENTS = 64
-#: How long begin reads ahead (it runs between two ticks in the core, which at 250 Hz leave under 4 ms): pump reads on.
-BEGIN_READ_S = 0.001
 #: Share of each axis' limits used to bring the axes back onto the path after a fault or before a resume.
 APPROACH_SHARE = 0.1
 #: Share of the effector's limits for the way back onto the path after a restart (up, over, down).
@@ -178,7 +176,7 @@ class GcodePlanner(Planner):
         self._stream: BinaryIO | None = None
         self._reader: ProgramReader | None = None
         self._batches: Any = None
-        self._store = PathStore()
+        self._store = PathStore(np.array(start_point(options).position))
         self._runner = Runner(self._store, options.lookahead_segments)
         self._trims = OffsetRamp(len(options.cables))
         self._approach = OffsetRamp(len(axes.names))
@@ -260,7 +258,7 @@ class GcodePlanner(Planner):
         self._reader = ProgramReader(self._stream, self._opts, start, RUNTIME_BATCH_SEGMENTS, keep_modals=True)
         self._batches = iter(self._reader)
         self._reset_overrides()
-        self._store = PathStore()
+        self._store = PathStore(np.array(start.position))
         self._runner = Runner(self._store, self._opts.lookahead_segments)
         self._extruding = ExtruderMap(self._opts.reverse_retract_mm)
         self._travel = None
@@ -275,9 +273,9 @@ class GcodePlanner(Planner):
 
     def begin(self, job: Job, position: FloatArray) -> None:
         assert isinstance(job, GcodeJob)
+        # Nothing is read here, at the tick boundary in the core (the first lines can take milliseconds: arcs,
+        # comments): pump reads after each tick, and until the first segment is in, the job holds at its start.
         self._open(job, start_point(self._opts, np.array([*self._effector(position), self._axis_e(position)])))
-        # Only a little here, at the tick boundary in the core: pump reads the rest between ticks.
-        self._read(time.perf_counter() + BEGIN_READ_S)
         # The cables may still hold the last job's trims: the joint-space join takes them off before moving on.
         self._place_extruder(position, None)
         self._join(position)
@@ -325,8 +323,6 @@ class GcodePlanner(Planner):
 
     def _place_extruder(self, position: FloatArray, front: tuple[float, float] | None) -> None:
         """E is taken where the extruder axis is (as G92 would): it is never driven to the path's number."""
-        if self._store.count == 0:
-            return
         self._extruding.place(self._axis_e(position), self._done_mm(), float(self._runner.point()[3]), front)
 
     def _start_travel(self, position: FloatArray) -> None:
@@ -381,8 +377,6 @@ class GcodePlanner(Planner):
     def _join(self, position: FloatArray, xyz: FloatArray | None = None) -> None:
         """The axes are at ``position``, off the path: bring them in joint space onto the setpoints of the nozzle
         at ``xyz`` (default: the cursor), the extruder where it is, before moving on."""
-        if self._store.count == 0:
-            return
         point = self._runner.point()
         nominal = self._setpoint(point[:3] if xyz is None else xyz, self._axis_e(position))
         offset = position - nominal
@@ -395,21 +389,19 @@ class GcodePlanner(Planner):
                 runner.invalidate()
 
     def rejoin(self, position: FloatArray) -> None:
-        if self._job is None or self._store.count == 0:
+        if self._job is None:
             return
         self._place_extruder(position, (self._extruding.front_mm, self._extruding.front_e_mm))
         # Back to where the setpoints were, on the path or on the way back onto it, which then goes on.
         self._join(position, None if self._travel is None else self._travel.point()[:3])
 
     def _read(self, deadline: float) -> None:
-        """Read and build segments until the store is far enough ahead of the cursor, or ``deadline``; whatever
-        the deadline, until the store holds the path's first segment (the cursor's place is known from it: a core
-        preempted past begin's deadline would otherwise start a job with no path)."""
+        """Read and build segments until the store is far enough ahead of the cursor, or ``deadline``."""
         if self._batches is None or self._store.complete:
             return
         wanted = self._runner.cursor.index + READ_AHEAD_WINDOWS * self._opts.lookahead_segments
         try:
-            while self._store.count == 0 or (self._store.count < wanted and time.perf_counter() < deadline):
+            while self._store.count < wanted and time.perf_counter() < deadline:
                 segments, marks = next(self._batches)
                 self._store.append(segments, marks)
         except StopIteration:
@@ -434,7 +426,7 @@ class GcodePlanner(Planner):
     def unload(self) -> None:
         self._close()
         self._job = None
-        self._store = PathStore()
+        self._store = PathStore(np.array(start_point(self._opts).position))
         self._runner = Runner(self._store, self._opts.lookahead_segments)
         self._travel = None
 

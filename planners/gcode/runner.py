@@ -27,9 +27,11 @@ EPS_MM = 1e-9
 
 
 class PathStore:
-    """All segments of the job in order, in growing chunks, with global indices."""
+    """All segments of the job in order, in growing chunks, with global indices, from ``origin`` (x, y, z, e mm:
+    where the path starts, the cursor's place until the first segment is read)."""
 
-    def __init__(self) -> None:
+    def __init__(self, origin: FloatArray) -> None:
+        self.origin = np.array(origin, dtype=float)
         self._chunks: list[Segments] = []
         self._first: list[int] = []  # global index of each chunk's first segment
         self._length_before: list[float] = []  # path length before each chunk, mm
@@ -233,6 +235,8 @@ class Runner:
     def point(self) -> FloatArray:
         """Where the cursor is: x, y, z, e (mm, machine frame)."""
         c = self.cursor
+        if self.store.count == 0:
+            return self.store.origin.copy()
         row = self.store.row(c.index)
         length = float(row.length[0])
         fraction = c.s_mm / length if length > 0 else 0.0
