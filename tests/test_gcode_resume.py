@@ -122,6 +122,25 @@ def test_a_resume_takes_e_where_it_is_and_comes_back_from_above() -> None:
     np.testing.assert_allclose(way[-1], target, atol=0.05)
 
 
+def test_a_resume_reads_only_the_driven_part_of_its_line_in_the_core() -> None:
+    """restore runs between two ticks in the real-time core: it reads the program only as far as the part of
+    the interrupted line already driven (4 planning windows took 50 ms there on a Benchy: a dozen skipped ticks),
+    and the job still resumes and runs to its end."""
+    from tether.planners.gcode.planner import RUNTIME_BATCH_SEGMENTS
+
+    program, _ = tower(layers=100)  # 500 segments, most of them still ahead after 6000 ticks
+    record = interrupted(program, 6000)
+    driver, rec = restarted(program, record)
+    store = rec.planner._store
+    assert 0 < store.count <= RUNTIME_BATCH_SEGMENTS and store.length_mm > record["resume"]["done_mm"]
+    driver.tick(3000)  # the way back and a few layers on: the read-ahead after each tick keeps it fed
+    assert driver.machine.state.state is State.RUNNING and driver.machine.state.reason is None
+    # Back on the path (the way back is done) and printing on: the extruder has moved forward since.
+    assert rec.planner._travel is None and store.count > 4 * RUNTIME_BATCH_SEGMENTS
+    requested = np.array(rec.requested)
+    assert requested[-1, EXTRUDER] > requested[0, EXTRUDER] + 1.0
+
+
 def test_a_fault_on_the_way_back_continues_the_way_after_clear() -> None:
     program, total_e = tower()
     record = interrupted(program, 6000)

@@ -297,7 +297,9 @@ class GcodePlanner(Planner):
         self._extruding.set_factor(self._checked_extrude(float(record.get("extrude_factor", 1.0))))
         self._trims.target = self._trims.value = np.array([record.get("trims_mm", {}).get(c, 0.0)
                                                            for c in self._opts.cables])
-        self._read(time.perf_counter() + 2.0)
+        # Only the part of the interrupted line already driven, here between two ticks in the core (a full
+        # read-ahead took 50 ms): pump reads on after the next tick.
+        self._read(0.0, through_mm=float(at["done_mm"]))
         self._skip(float(at["done_mm"]))
         self._done_before_mm = max(float(record.get("path_done_mm", 0.0)) - float(at["done_mm"]), 0.0)
         top = record.get("top_z_mm")
@@ -395,13 +397,15 @@ class GcodePlanner(Planner):
         # Back to where the setpoints were, on the path or on the way back onto it, which then goes on.
         self._join(position, None if self._travel is None else self._travel.point()[:3])
 
-    def _read(self, deadline: float) -> None:
-        """Read and build segments until the store is far enough ahead of the cursor, or ``deadline``."""
+    def _read(self, deadline: float, through_mm: float = -1.0) -> None:
+        """Read and build segments until the store is far enough ahead of the cursor, or ``deadline``; whatever
+        the deadline, until it holds more than ``through_mm`` of path."""
         if self._batches is None or self._store.complete:
             return
+        store = self._store
         wanted = self._runner.cursor.index + READ_AHEAD_WINDOWS * self._opts.lookahead_segments
         try:
-            while self._store.count < wanted and time.perf_counter() < deadline:
+            while store.length_mm <= through_mm or (store.count < wanted and time.perf_counter() < deadline):
                 segments, marks = next(self._batches)
                 self._store.append(segments, marks)
         except StopIteration:

@@ -51,6 +51,11 @@ class PathStore:
         for mark in marks:
             self.marks.setdefault(mark.index, []).append(mark)
 
+    @property
+    def length_mm(self) -> float:
+        """The path length the store holds."""
+        return self._total_mm
+
     def window(self, start: int, stop: int) -> Segments:
         """Segments [start, stop) as one Segments (stop clipped to what is known)."""
         stop = min(stop, self.count)
