@@ -13,15 +13,17 @@ from __future__ import annotations
 import json
 import logging
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from tether.daemon.plugins import transport_class
 from tether.daemon.settings import Settings, SettingsError, TransportSection, simulated
-from tether.daemon.sim.slcan import SlcanBridge
 from tether.daemon.transports.base import Simulator, bound_axes
 from tether.protocol.messages import MethodSpec, NoParams
+
+if TYPE_CHECKING:
+    from tether.daemon.sim.slcan import SlcanBridge
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +78,10 @@ class SimulatorHost:
         reached = (await simulator.start()).model_dump(mode="json")
         bridge = None
         if self.slcan and reached.get("interface") == "virtual":
+            # Imported here: python-can costs every process that imports this module 35 ms at start-up (tetherd,
+            # the simulators), and only a CAN simulator reached through slcan needs it.
+            from tether.daemon.sim.slcan import SlcanBridge
+
             bridge = SlcanBridge(str(reached["channel"]), int(reached["bitrate"]))
             try:
                 reached |= {"interface": "slcan", "channel": await bridge.start()}
