@@ -2,7 +2,8 @@
 
 The host side here is plain python-can on the simulator's virtual bus, frames as devices.md documents them: each
 node to closed loop, Set_Controller_Mode(torque, passthrough), Set_Input_Torque; the encoder estimates then show
-each cable's length, tight at the tension the torque makes, with the effector held where it hung."""
+each cable's length, tight at the tension the torque makes, with the effector held where it hung. A winch pulls with
+the torque that reels in: negative on printer9, whose motors turn forward as they pay out."""
 
 from __future__ import annotations
 
@@ -71,14 +72,14 @@ def test_torque_mode_reads_the_true_cables_tight_at_their_tension() -> None:
     sim, names = simulator()
     settings = load_settings(CONFIG)
     radius_m = [1.0 / (2 * math.pi * settings.axes[n].turns_per_unit()) / 1000.0 for n in names]
-    turns = asyncio.run(torque_readings(sim, [TENSION_N * r for r in radius_m]))
+    turns = asyncio.run(torque_readings(sim, [-TENSION_N * r for r in radius_m]))
     assert sorted(turns) == sorted(n.node_id for n in sim.nodes)
     read_mm, _ = sim.turns.from_turns(np.array([turns[n.node_id] for n in sim.nodes]), np.zeros(len(names)))
     truth = TrueMachine(GcodeOptions.model_validate(settings.planner.options), TruthOptions.model_validate(TRUTH))
     # Held where it hung from the cables at home when the winches let go of position control.
     held = truth.pose(truth.free_lengths(np.array([settings.axes[n].home_mm for n in names])))  # type: ignore[union-attr]
-    assert sim.held is not None
-    np.testing.assert_allclose(sim.held, held, atol=1e-6)
+    assert sim.winches is not None and sim.winches.held is not None
+    np.testing.assert_allclose(sim.winches.held, held, atol=1e-6)
     expected = truth.tight_readings(held, TENSION_N)
     np.testing.assert_allclose(read_mm, expected, atol=1e-3)
     # cable3's reading: its free length (the distance, less the stretch at 10 N) plus its encoder's zero error.

@@ -101,8 +101,8 @@ def test_tension_reads_the_tight_cables_and_release_holds_them_where_they_are() 
             tight = r.feedback()
             assert r.modes() == {"CLOSED_LOOP_CONTROL/TORQUE"}
             # The true machine's cables, tight where the effector hung (the oracle: cable_truth's model).
-            truth = r.sim.truth
-            assert truth is not None
+            assert r.sim.winches is not None
+            truth = r.sim.winches.truth
             held = truth.pose(truth.free_lengths(before))
             np.testing.assert_allclose(tight, truth.tight_readings(held, TENSION_N), atol=1e-3)
             assert np.max(np.abs(tight - before)) > 1.0

@@ -77,3 +77,23 @@ def test_a_spool_too_small_for_the_cable_is_refused() -> None:
     spool = {"drum_radius_mm": 30.0, "cable_diameter_mm": 2.0, "width_mm": 20.0, "wound_at_zero_mm": 1000.0}
     with pytest.raises(ValueError, match="cannot pay out more cable"):
         LinearAxis(min_mm=300, max_mm=5000, home_mm=1000, max_speed_mm_s=500, max_accel_mm_s2=5000, spool=spool)
+
+
+def test_a_winch_holds_its_tension_with_the_torque_that_reels_in() -> None:
+    # 40 mm a turn is a 6.366 mm drum radius: 10 N is 0.0637 N m, against the turns that pay out (forward here).
+    cable = _map()
+    torque = cable.reel_in_torque_nm(np.array([400.0, 0.0]), np.array([10.0, 0.0]))[0]
+    assert torque == pytest.approx(-10.0 * 40.0 / (2 * math.pi) / 1000.0)
+    assert cable.tension_n(np.array([400.0, 0.0]), np.array([torque, 0.0]))[0] == pytest.approx(10.0)
+    assert cable.tension_n(np.array([400.0, 0.0]), np.array([-torque, 0.0]))[0] == 0.0  # it pays out: no pull
+
+
+@given(st.floats(300.0, 5000.0), st.floats(0.0, 2500.0))
+def test_a_spool_pulls_with_its_radius_where_the_cable_leaves_it(position_mm: float, tension_n: float) -> None:
+    # Oracle: the work balance T dx = τ dθ, the motor's turns for a 1 µm pay-out differenced.
+    m = _spooled()
+    at = np.array([position_mm])
+    turns_per_mm = (m.to_turns(at + 5e-4, np.zeros(1))[0] - m.to_turns(at - 5e-4, np.zeros(1))[0])[0] / 1e-3
+    torque = m.reel_in_torque_nm(at, np.array([tension_n]))[0]
+    assert torque == pytest.approx(-tension_n / (2 * math.pi * turns_per_mm * 1000.0), rel=1e-5, abs=1e-12)
+    assert m.tension_n(at, np.array([torque]))[0] == pytest.approx(tension_n, rel=1e-9, abs=1e-9)

@@ -13,15 +13,22 @@ distance from its attach point; ``pose`` finds where these forces cancel gravity
 energy, which is convex in the position (damped Newton from the rigid fit). Rigid cables (no stiffness given)
 have no equilibrium of their own when their lengths disagree: the pose is then the least-squares fit of the
 lengths, as forward kinematics does.
+
+Winches (``TorqueWinches``, what the ODrive CAN and relay simulators share): a winch in closed loop and torque mode
+pays out or reels in until its cable is tight at the tension its torque makes, with the effector held where it hung
+when the first of them let go of position control (the operator's hand).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
 from tether.daemon.settings import Settings
 from tether.daemon.sim.truth_options import TruthOptions
-from tether.daemon.transports.base import TransportError
+from tether.daemon.transports.base import AxisBinding, TransportError
+from tether.daemon.transports.units import TurnsMap
 from tether.planners.base import FloatArray
 from tether.planners.gcode.cables import CableGeometry
 from tether.planners.gcode.calibration import Gauge
@@ -137,6 +144,48 @@ class TrueMachine:
         noise = self._rng.normal(0.0, self.noise_mm, len(free)) if self.noise_mm > 0.0 else 0.0
         readings: FloatArray = free + self.zero_offset_mm + noise
         return readings
+
+
+class TorqueWinches:
+    """A transport's winches (its axes, in binding order; every cable of the true machine among them) on the true
+    machine: where those in torque mode bring their motors, and where the effector is."""
+
+    def __init__(self, name: str, truth: TrueMachine, axes: Sequence[AxisBinding]) -> None:
+        names = [a.name for a in axes]
+        missing = [c for c in truth.cables if c not in names]
+        if missing:
+            raise ValueError(f"{name}: a true machine needs every cable on this transport ({', '.join(missing)} are "
+                             "not)")
+        self.truth = truth
+        self.turns = TurnsMap(axes)  # the settings the machine was built on: its motors' turns keep their meaning
+        self.order = np.array([names.index(c) for c in truth.cables])
+        self.held: FloatArray | None = None  # where the effector is held while winches are in torque mode
+
+    def _readings(self, position_turns: FloatArray) -> FloatArray:
+        readings, _ = self.turns.from_turns(position_turns, np.zeros(len(position_turns)))
+        return readings
+
+    def pull(self, position_turns: FloatArray, torque_nm: FloatArray, pulling: np.ndarray) -> FloatArray:
+        """Each motor's position (turns) once the winches in torque mode (``pulling``) have their cables tight at
+        the tension ``torque_nm`` makes; the others stay where they are."""
+        if not pulling.any():
+            self.held = None
+            return position_turns
+        readings = self._readings(position_turns)
+        if self.held is None:
+            self.held = self.truth.pose(self.truth.free_lengths(readings[self.order]))
+        tension = self.turns.tension_n(readings, torque_nm)
+        tight = readings.copy()
+        tight[self.order] = self.truth.tight_readings(self.held, tension[self.order])
+        turns, _ = self.turns.to_turns(tight, np.zeros(len(tight)))
+        moved: FloatArray = np.where(pulling, turns, position_turns)
+        return moved
+
+    def effector_mm(self, position_turns: FloatArray) -> FloatArray:
+        """Where the effector is with the motors at ``position_turns``: held, or hanging on the cables."""
+        if self.held is not None:
+            return self.held
+        return self.truth.pose(self.truth.free_lengths(self._readings(position_turns)[self.order]))
 
 
 def machine_for(settings: Settings | None, transport: str, truth: TruthOptions) -> TrueMachine:

@@ -4,8 +4,9 @@ Each node runs the axis state machine the transport relies on (idle, closed loop
 Estop idles the axis), sends its heartbeat and encoder estimates at the configured periods, and follows
 Set_Input_Pos in position control only (as the firmware does: the frame does not switch the mode) with a
 velocity-limited first-order motor. In torque mode (Set_Controller_Mode torque, Set_Input_Torque) a winch of a
-true cable machine (``options.truth``, ``cable_truth.py``) holds its cable tight at the tension its torque makes,
-and its encoder reads the cable's length there. Faults are injected on demand (``inject``).
+true cable machine (``options.truth``, ``cable_truth.TorqueWinches``) holds its cable tight at the tension its
+torque makes toward reeling in, and its encoder reads the cable's length there. Faults are injected on demand
+(``inject``).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from typing import Any
 import can
 import numpy as np
 
-from tether.daemon.sim.cable_truth import TrueMachine
+from tether.daemon.sim.cable_truth import TorqueWinches, TrueMachine
 from tether.daemon.sim.motor import FirstOrderMotors
 from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports.base import AxisBinding, Simulator
@@ -144,21 +145,8 @@ class OdriveCanSimulator(Simulator):
         self._advanced_at = 0.0
         self.setpoints_received = 0
         self.turns = turns
-        self.truth = truth
+        self.winches = None if truth is None else TorqueWinches(name, truth, axes)
         self.torque_nm = np.zeros(len(axes))
-        self.held: FloatArray | None = None  # where the effector is held while winches are in torque mode
-        self._cable_order = np.arange(len(axes))
-        self._drum_radius_m = np.ones(len(axes))
-        if truth is not None:
-            names = [a.name for a in axes]
-            missing = [c for c in truth.cables if c not in names]
-            if missing:
-                raise ValueError(f"{name}: a true machine needs every cable on this transport ({', '.join(missing)} "
-                                 "are not)")
-            self._cable_order = np.array([names.index(c) for c in truth.cables])
-            # A drum of r m turns a torque of r·T N m into the cable's tension T: 1 turn pays out 2πr of cable.
-            self._drum_radius_m = np.array([1.0 / (2.0 * np.pi * a.settings.turns_per_unit()) / 1000.0
-                                            for a in axes])
 
     # ----- lifecycle -------------------------------------------------------------------------------------------
 
@@ -201,33 +189,18 @@ class OdriveCanSimulator(Simulator):
         self._pull(closed)
 
     def _pull(self, closed: FloatArray) -> None:
-        """Winches in torque mode: each pays out or reels in until its cable is tight at the tension its torque
-        makes, with the effector held where it was when the first of them let go of position control (the
-        operator's hand). Without a true machine the winch just holds."""
-        torque = closed & np.array([n.control_mode == cs.ControlMode.TORQUE for n in self.nodes])
-        if not torque.any() or self.truth is None:
-            self.held = None
+        """Winches in torque mode reel their cables tight on the true machine (``TorqueWinches``); without one they
+        just hold."""
+        if self.winches is None:
             return
-        order = self._cable_order
-        if self.held is None:
-            readings, _ = self.turns.from_turns(self.motors.position, np.zeros(len(self.nodes)))
-            self.held = self.truth.pose(self.truth.free_lengths(readings[order]))
-        tension = np.maximum(self.torque_nm / self._drum_radius_m, 0.0)
-        tight = np.empty(len(self.nodes))
-        tight[order] = self.truth.tight_readings(self.held, tension[order])
-        turns, _ = self.turns.to_turns(tight, np.zeros(len(self.nodes)))
-        self.motors.position = np.where(torque, turns, self.motors.position)
+        torque = closed & np.array([n.control_mode == cs.ControlMode.TORQUE for n in self.nodes])
+        self.motors.position = self.winches.pull(self.motors.position, self.torque_nm, torque)
         self.motors.velocity = np.where(torque, 0.0, self.motors.velocity)
         self.target = np.where(torque, self.motors.position, self.target)
 
     def effector_mm(self) -> FloatArray | None:
         """Where the true machine's effector is now (None without one): held, or hanging on the cables."""
-        if self.truth is None:
-            return None
-        if self.held is not None:
-            return self.held
-        readings, _ = self.turns.from_turns(self.motors.position, np.zeros(len(self.nodes)))
-        return self.truth.pose(self.truth.free_lengths(readings[self._cable_order]))
+        return None if self.winches is None else self.winches.effector_mm(self.motors.position)
 
     def state(self) -> dict[str, Any]:
         """The true effector (None without a truth) and each node's axis state and control mode, by node id."""

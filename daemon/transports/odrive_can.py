@@ -36,7 +36,7 @@ from tether.daemon.transports.base import (
     WireBudget,
 )
 from tether.daemon.transports.slcan import SlcanBus
-from tether.daemon.transports.units import TurnsMap
+from tether.daemon.transports.units import TurnsMap, turns_device
 from tether.planners.base import FloatArray
 
 log = logging.getLogger(__name__)
@@ -351,11 +351,10 @@ class OdriveCanTransport(Transport):
 
     def hold_tension(self, tensions_n: FloatArray) -> None:
         """Every winch holds its cable at ``tensions_n`` (N) in torque mode, as calibration's collect reads them
-        (torque = tension x the drum's radius where the cable leaves it). Set_Input_Pos frames sent meanwhile are
+        (``TurnsMap.reel_in_torque_nm``: the torque toward reeling in). Set_Input_Pos frames sent meanwhile are
         ignored by the boards; ``hold_position`` goes back."""
         position, _ = self.turns.from_turns(self.pos_turns, self.vel_turns_s)
-        _, turns_per_mm_s = self.turns.to_turns(position, np.ones(len(self.nodes)))
-        torque_nm = np.asarray(tensions_n, dtype=float) / (2.0 * math.pi * np.abs(turns_per_mm_s)) / 1000.0
+        torque_nm = self.turns.reel_in_torque_nm(position, tensions_n)
         for node, torque in zip(self.nodes, torque_nm.tolist(), strict=True):
             self._send(cs.can_id(node, cs.Cmd.SET_INPUT_TORQUE), cs.encode_input_torque(0.0))
             self._send(cs.can_id(node, cs.Cmd.SET_CONTROLLER_MODE),
@@ -515,9 +514,7 @@ class OdriveCanTransport(Transport):
 
     @classmethod
     def simulated_device(cls, axis: AxisSettings) -> dict[str, Any]:
-        """The simulated boards count turns: a new unit map or home of the same axes (``calibrate apply``) is the
-        same winches read otherwise, so the simulator (its true machine, where its motors are) carries on."""
-        return axis.model_dump(mode="json", exclude={"turns_at_zero", "turns_per_mm", "home_mm"})
+        return turns_device(axis)
 
     @classmethod
     def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding],

@@ -5,18 +5,26 @@ Most axes are linear: ``turns = turns_at_zero + turns_per_unit * position``. A w
 its winding radius grows with the cable on the drum, so a turn pays out more cable when the drum is full. For a
 drum of bare radius r0, cable diameter d and width W, with w mm wound the radius is r(w) = sqrt(r0² + k w),
 k = d² / (π W), and the drum has turned theta(w) = (r(w) - r0) / (π k) times since it was empty.
+
+Paying out cable turns the motor forward (its turns grow: ``turns_per_mm`` is positive, and so is a spool's
+rate), so a winch holds its cable at a tension T with the torque that reels it in, a negative one:
+-T / (2π · turns per m of cable), the tension times the drum's radius where the cable leaves it, over the gear.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
-from tether.daemon.settings import LinearAxis
+from tether.daemon.settings import AxisSettings, LinearAxis
 from tether.daemon.transports.base import AxisBinding
 from tether.planners.base import FloatArray
+
+#: mm per m, for turns per mm of cable to turns per m in the torque a tension makes.
+MM_PER_M = 1000.0
 
 
 class TurnsMap:
@@ -65,3 +73,29 @@ class TurnsMap:
             position = np.where(self.spooled, self._w0 - wound, position)
             velocity = np.where(self.spooled, turns_s / self._gear * 2.0 * math.pi * radius, velocity)
         return position, velocity
+
+    def _turns_per_m(self, position_mm: FloatArray) -> FloatArray:
+        """Motor turns per m of cable paid out at ``position_mm``."""
+        _, turns_per_mm = self.to_turns(position_mm, np.ones(len(self.scale)))
+        per_m: FloatArray = turns_per_mm * MM_PER_M
+        return per_m
+
+    def reel_in_torque_nm(self, position_mm: FloatArray, tensions_n: FloatArray) -> FloatArray:
+        """The motor torque (N m) that holds each cable at ``tensions_n`` (N) with the axes at ``position_mm``:
+        toward reeling in, the tension times the drum's radius where the cable leaves it (over the gear)."""
+        torque: FloatArray = -np.asarray(tensions_n, dtype=float) / (2.0 * math.pi * self._turns_per_m(position_mm))
+        return torque
+
+    def tension_n(self, position_mm: FloatArray, torque_nm: FloatArray) -> FloatArray:
+        """The tension (N) a motor torque holds each cable at (``reel_in_torque_nm``'s inverse); none from a torque
+        that pays out."""
+        tension: FloatArray = np.maximum(-np.asarray(torque_nm, dtype=float) * 2.0 * math.pi
+                                         * self._turns_per_m(position_mm), 0.0)
+        return tension
+
+
+def turns_device(axis: AxisSettings) -> dict[str, Any]:
+    """What a simulated motor that counts turns is built from: not the axis' unit map or home, so that a new one of
+    the same axes (``calibrate apply``) reads the same winches otherwise and their simulator (its true machine,
+    where its motors are) carries on."""
+    return axis.model_dump(mode="json", exclude={"turns_at_zero", "turns_per_mm", "home_mm"})
