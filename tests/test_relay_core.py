@@ -55,6 +55,37 @@ def test_relay_watchdog_idles_the_boards() -> None:
     assert [e.code for e in errors] == [rp.ErrorCode.WATCHDOG]
 
 
+def test_torque_mode_through_the_relay_and_back_to_position_control() -> None:
+    """TORQUE puts the boards' motors in torque control at the torque; setpoints meanwhile still bring feedback but
+    do not switch them back; HOLD returns them to position control where it says, with no torque feed-forward."""
+    core, boards = relay_with_boards()
+    exchange(core, boards, rp.encode_frame(0, rp.FrameType.ARM, rp.encode_mask(0b1111)), 0)
+    out = exchange(core, boards, rp.encode_frame(1, rp.FrameType.TORQUE, rp.encode_values(0b1111, [-0.2] * 4)), 0)
+    assert [f.type for f in out] == [rp.FrameType.ACK]
+    assert [b.control_mode for b in boards] == [[rp.CONTROL_TORQUE] * 2] * 2
+    assert boards[1].torque_nm.tolist() == [-0.2, -0.2]
+    payload = rp.encode_pairs(0b1111, [(5.0, 0.0)] * 4)
+    replies = [f for t in (10, 20)
+               for f in exchange(core, boards, rp.encode_frame(t, rp.FrameType.SETPOINT, payload), t)]
+    assert [rp.decode_pairs(f.payload)[0] for f in replies if f.type == rp.FrameType.FEEDBACK] == [[0, 2], [1, 3]]
+    assert all(b.pulling().all() for b in boards)  # no `p` line reached them
+    exchange(core, boards, rp.encode_frame(2, rp.FrameType.HOLD, rp.encode_values(0b0011, [0.25, 1.25])), 30)
+    assert boards[0].control_mode == [rp.CONTROL_POSITION] * 2 and boards[0].target.tolist() == [0.25, 1.25]
+    assert boards[0].torque_nm.tolist() == [0.0, 0.0] and boards[1].pulling().all()
+
+
+def test_the_watchdog_idles_motors_in_torque_mode_and_arm_does_not_pull_again() -> None:
+    core, boards = relay_with_boards()
+    exchange(core, boards, rp.encode_frame(0, rp.FrameType.ARM, rp.encode_mask(0b1111)), 0)
+    exchange(core, boards, rp.encode_frame(1, rp.FrameType.TORQUE, rp.encode_values(0b1111, [-0.2] * 4)), 0)
+    for index, data in core.poll(250).items():
+        boards[index].receive(data, 0.25)
+    assert not any(b.pulling().any() or any(b.closed_loop) for b in boards)
+    exchange(core, boards, rp.encode_frame(2, rp.FrameType.ARM, rp.encode_mask(0b1111)), 300)
+    assert all(all(b.closed_loop) and not b.pulling().any() for b in boards)
+    assert [b.torque_nm.tolist() for b in boards] == [[0.0, 0.0]] * 2
+
+
 def test_board_error_replies_are_reported() -> None:
     core, boards = relay_with_boards()
     assert boards[0].receive(b"p 7 1.0 0\nf 0 1\nbogus\n", 0.0) == (
@@ -91,6 +122,9 @@ def host_frames(draw: st.DrawFn) -> bytes:
         mask = draw(st.integers(0, 0x3FF))
         pairs = [(draw(values), draw(values)) for _ in rp.mask_slots(mask)]
         payload = rp.encode_mask(mask) + b"".join(struct.pack("<ff", p, v) for p, v in pairs)
+    elif ftype in (rp.FrameType.TORQUE, rp.FrameType.HOLD):
+        mask = draw(st.integers(0, 0x3FF))
+        payload = rp.encode_mask(mask) + b"".join(struct.pack("<f", draw(values)) for _ in rp.mask_slots(mask))
     elif ftype in (rp.FrameType.POLL, rp.FrameType.ARM, rp.FrameType.IDLE):
         payload = struct.pack("<H", draw(masks))
     elif ftype == rp.FrameType.CONFIG:

@@ -105,6 +105,35 @@ def test_bad_pair_payloads_name_the_problem(payload: bytes, message: str) -> Non
         rp.decode_pairs(payload)
 
 
+@given(st.integers(0, 0x3FF), st.data())
+def test_torque_and_hold_payloads_round_trip(mask: int, data: st.DataObject) -> None:
+    values = data.draw(st.lists(st.floats(width=32, allow_nan=False), min_size=len(rp.mask_slots(mask)),
+                                max_size=len(rp.mask_slots(mask))))
+    payload = rp.encode_values(mask, values)
+    frame = rp.encode_frame(7, rp.FrameType.TORQUE, payload)
+    (back,) = rp.FrameParser().feed(frame)
+    assert (back.type, len(payload)) == (rp.FrameType.TORQUE, 2 + 4 * len(values))
+    assert rp.decode_values(back.payload) == (rp.mask_slots(mask), values)
+
+
+@pytest.mark.parametrize(("payload", "message"), [
+    (b"", "2-byte slot mask"), (b"\x03\x00" + bytes(4), "mask names 2 slots but 4 bytes follow \\(need 8\\)"),
+    (b"\x01\x00" + bytes(8), "mask names 1 slots but 8 bytes follow"), (b"\x00\x08" + bytes(4), "beyond 9")])
+def test_bad_torque_and_hold_payloads_name_the_problem(payload: bytes, message: str) -> None:
+    with pytest.raises(rp.ProtocolError, match=message):
+        rp.decode_values(payload)
+
+
+def test_the_torque_frame_for_nine_winches() -> None:
+    # printer9: 10 N on each 40 mm drum, toward reeling in.
+    frame = rp.encode_frame(0x2B, rp.FrameType.TORQUE, rp.encode_values(0x1FF, [-0.2] * 9))
+    assert frame[:6].hex(" ") == "a5 2b 07 26 ff 01" and len(frame) == 6 + 2 + 36
+    assert rp.torque_line(1, -0.2) == b"c 1 -0.2000\n"
+    assert rp.hold_line(0, -96.0) == b"p 0 -96.0000 0 0\n"
+    assert rp.control_mode_line(1, rp.CONTROL_POSITION) == b"w axis1.controller.config.control_mode 3\n"
+    assert rp.zero_torque_line(0) == b"w axis0.controller.input_torque 0\n"
+
+
 def test_relay_errors_name_board_motor_and_axis() -> None:
     error = rp.RelayError.decode(rp.RelayError(rp.ErrorCode.BOARD_TIMEOUT, 3, 1).encode())
     assert error.describe({7: "cable8"}) == "relay: board 3 motor 1 (axis cable8) did not answer the feedback poll"
@@ -151,10 +180,24 @@ def test_unprintable_setpoint_is_refused(pos: float, vel: float) -> None:
         rp.setpoint_line(0, pos, vel)
 
 
+@given(st.integers(0, 1), f32s)
+def test_torque_and_hold_lines_round_exactly(motor: int, value: float) -> None:
+    assert rp.torque_line(motor, value) == f"c {motor} {exact_fixed(value, 4)}\n".encode()
+    assert rp.hold_line(motor, value) == f"p {motor} {exact_fixed(value, 4)} 0 0\n".encode()
+
+
+@pytest.mark.parametrize("value", [3e5, -3e5, float("nan"), float("inf")])
+def test_unprintable_torques_and_holds_are_refused(value: float) -> None:
+    with pytest.raises(rp.ProtocolError, match="cannot be sent"):
+        rp.torque_line(0, value)
+    with pytest.raises(rp.ProtocolError, match="cannot be sent"):
+        rp.hold_line(0, value)
+
+
 def test_the_vector_file_is_what_the_python_side_writes() -> None:
     """The C++ core's tests read this same file (make test): equal files mean the two sides agree."""
     script = runpy.run_path(str(FIRMWARE / "test" / "make_vectors.py"))
     written = [line for line in VECTORS.read_text().splitlines() if not line.startswith("#")]
     assert written == list(script["vectors"]())
     kinds = {line.split()[0] for line in written}
-    assert kinds == {"crc", "frame", "pline", "fline", "fbad", "stream", "reset", "route"}
+    assert kinds == {"crc", "frame", "pline", "tline", "hline", "fline", "fbad", "stream", "reset", "route"}

@@ -5,6 +5,12 @@ bytes (the simulator over a pty, the tests directly). Pure logic, no I/O: time i
 Per host frame: SETPOINT writes ``p <motor> <pos> <vel>`` for every slot in its mask, then polls ``f <motor>`` on
 one motor per board (round robin between a board's motors; a board whose last poll is still unanswered is not
 polled again). When every poll has been answered or has timed out, the answers go back in one FEEDBACK frame.
+
+Torque mode (calibration): TORQUE writes ``c <motor> <torque>`` and marks the slots; SETPOINT then writes them no
+``p`` line (ODrive's ``p`` switches back to position control) but still polls them. HOLD ends it: position control
+holding where the encoder is (``controller.config.control_mode 3``), then ``p <motor> <pos> 0 0``. IDLE, ARM and
+the watchdog end it too, and ARM puts every motor in position control without torque feed-forward before closed
+loop, so that a motor idled while it pulled is never armed pulling.
 """
 
 from __future__ import annotations
@@ -19,6 +25,10 @@ HEARTBEAT_PERIOD_MS = 100
 DEFAULT_WATCHDOG_MS = 200
 #: Unanswered ``f`` polls a board may have at once.
 MAX_PENDING = 4
+#: The firmware's buffers (bytes) to the host and to each board: what does not fit is dropped, a frame or a line
+#: at a time, and counted (``overflows``).
+HOST_BUFFER = 256
+BOARD_BUFFER = 256
 
 
 @dataclass
@@ -38,19 +48,30 @@ class RelayCore:
         self.last_host_ms: int | None = None
         self.tripped = False
         self.armed = 0
+        self.torque = 0  # slots in torque mode, as far as the relay asked
         self.next_heartbeat_ms: int | None = None
         self.muted: set[int] = set()  # fault injection: frame types this relay no longer sends
         self.feedback: dict[int, tuple[float, float]] = {}
         self.to_host = bytearray()
         self.to_board = [bytearray() for _ in range(boards)]
+        self.overflows = 0
 
     # ----- output ---------------------------------------------------------------------------------------------
 
     def _send(self, ftype: int, payload: bytes = b"") -> None:
         if ftype in self.muted:
             return
+        if len(self.to_host) + rp.OVERHEAD + len(payload) > HOST_BUFFER:
+            self.overflows += 1
+            return
         self.to_host += rp.encode_frame(self.seq, ftype, payload)
         self.seq = (self.seq + 1) & 0xFF
+
+    def _to_board(self, board: int, line: bytes) -> None:
+        if len(self.to_board[board]) + len(line) > BOARD_BUFFER:
+            self.overflows += 1
+            return
+        self.to_board[board] += line
 
     def _error(self, code: rp.ErrorCode, board: int = rp.NO_BOARD, motor: int = 0) -> None:
         self._send(rp.FrameType.ERROR, rp.RelayError(code, board, motor).encode())
@@ -93,8 +114,8 @@ class RelayCore:
             slots, pairs = rp.decode_pairs(frame.payload)
             wired = self._wired(slots)
             for slot, (pos, vel) in zip(slots, pairs, strict=True):
-                if slot in wired:
-                    self.to_board[slot // 2] += rp.setpoint_line(slot % 2, pos, vel)
+                if slot in wired and not self.torque >> slot & 1:
+                    self._to_board(slot // 2, rp.setpoint_line(slot % 2, pos, vel))
             self._poll_round_robin(wired, now_ms)
         elif kind == rp.FrameType.POLL:
             for slot in self._wired(rp.mask_slots(rp.decode_mask(frame.payload))):
@@ -104,12 +125,31 @@ class RelayCore:
             arm = kind == rp.FrameType.ARM
             if arm:
                 for board in sorted({s // 2 for s in slots}):
-                    self.to_board[board] += rp.CLEAR_ERRORS_LINE
+                    self._to_board(board, rp.CLEAR_ERRORS_LINE)
                 self.tripped = False
             for slot in slots:
-                self.to_board[slot // 2] += rp.state_line(slot % 2, rp.AXIS_CLOSED_LOOP if arm else rp.AXIS_IDLE)
+                if arm:  # a motor idled while it pulled is never armed pulling
+                    self._to_board(slot // 2, rp.zero_torque_line(slot % 2))
+                    self._to_board(slot // 2, rp.control_mode_line(slot % 2, rp.CONTROL_POSITION))
+                self._to_board(slot // 2, rp.state_line(slot % 2, rp.AXIS_CLOSED_LOOP if arm else rp.AXIS_IDLE))
             mask = rp.slot_mask(slots)
             self.armed = self.armed | mask if arm else self.armed & ~mask
+            self.torque &= ~mask
+            self._send(rp.FrameType.ACK, rp.encode_ack(frame.seq, kind))
+        elif kind in (rp.FrameType.TORQUE, rp.FrameType.HOLD):
+            slots, values = rp.decode_values(frame.payload)
+            pull = kind == rp.FrameType.TORQUE
+            # Every value printed before any line is queued: a frame is refused whole, never half done.
+            lines = [[rp.torque_line(s % 2, v)] if pull else [rp.control_mode_line(s % 2, rp.CONTROL_POSITION),
+                                                              rp.hold_line(s % 2, v)]
+                     for s, v in zip(slots, values, strict=True)]
+            wired = self._wired(slots)
+            for slot, texts in zip(slots, lines, strict=True):
+                if slot in wired:
+                    for text in texts:
+                        self._to_board(slot // 2, text)
+            mask = rp.slot_mask(wired)
+            self.torque = self.torque | mask if pull else self.torque & ~mask
             self._send(rp.FrameType.ACK, rp.encode_ack(frame.seq, kind))
         elif kind == rp.FrameType.CONFIG:
             if len(frame.payload) != 2:
@@ -137,7 +177,7 @@ class RelayCore:
             return
         board.pending.append((slot, now_ms + REPLY_TIMEOUT_MS))
         board.last_polled = slot
-        self.to_board[slot // 2] += rp.poll_line(slot % 2)
+        self._to_board(slot // 2, rp.poll_line(slot % 2))
 
     # ----- board side -----------------------------------------------------------------------------------------
 
@@ -186,7 +226,8 @@ class RelayCore:
         """The host went silent: every motor of every board idle, and say so."""
         for index in range(len(self.boards)):
             for motor in range(rp.MOTORS_PER_BOARD):
-                self.to_board[index] += rp.state_line(motor, rp.AXIS_IDLE)
+                self._to_board(index, rp.state_line(motor, rp.AXIS_IDLE))
         self.armed = 0
+        self.torque = 0
         self.tripped = True
         self._error(rp.ErrorCode.WATCHDOG)

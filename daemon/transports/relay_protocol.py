@@ -31,12 +31,14 @@ SLOTS = BOARDS * MOTORS_PER_BOARD
 MAX_PAYLOAD = 2 + SLOTS * 8
 #: An ODrive ASCII line is at most 256 characters.
 MAX_LINE_CHARS = 256
-#: Digits after the decimal point in the ASCII ``p`` command: 1e-4 turn, 1e-3 turn/s.
+#: Digits after the decimal point in the ASCII ``p`` command: 1e-4 turn, 1e-3 turn/s; in ``c``: 1e-4 N m.
 POS_DECIMALS = 4
 VEL_DECIMALS = 3
+TORQUE_DECIMALS = 4
 
 _MASK = struct.Struct("<H")
 _PAIR = struct.Struct("<ff")
+_VALUE = struct.Struct("<f")
 
 
 class FrameType(IntEnum):
@@ -46,6 +48,8 @@ class FrameType(IntEnum):
     IDLE = 0x04       # host -> relay: mask; request idle; ACK
     CONFIG = 0x05     # host -> relay: u16 host-silence watchdog in ms; ACK
     HEARTBEAT = 0x06  # host -> relay: empty. relay -> host: u8 flags, u16 bad-CRC count, u16 seq-gap count
+    TORQUE = 0x07     # host -> relay: mask, then f32 N m per slot; torque mode at that torque (`c`); ACK
+    HOLD = 0x08       # host -> relay: mask, then f32 turns per slot; position control holding there; ACK
     FEEDBACK = 0x81   # relay -> host: mask, then (f32 turns, f32 turns/s) per slot in the mask
     ACK = 0x82        # relay -> host: u8 seq and u8 type of the frame acknowledged
     ERROR = 0x83      # relay -> host: u8 code, u8 board, u8 motor
@@ -186,14 +190,30 @@ def encode_pairs(mask: int, pairs: Sequence[tuple[float, float]]) -> bytes:
     return _MASK.pack(mask) + b"".join(_PAIR.pack(p, v) for p, v in pairs)
 
 
-def decode_pairs(payload: bytes) -> tuple[list[int], list[tuple[float, float]]]:
+def _slots_of(payload: bytes, per_slot: int) -> list[int]:
+    """The slots a mask-led payload names, checked against its length (``per_slot`` bytes each)."""
     if len(payload) < 2:
-        raise ProtocolError("a setpoint or feedback payload starts with a 2-byte slot mask")
+        raise ProtocolError("a payload of slot values starts with a 2-byte slot mask")
     slots = mask_slots(decode_mask(payload[:2]))
-    if len(payload) != 2 + 8 * len(slots):
+    if len(payload) != 2 + per_slot * len(slots):
         raise ProtocolError(f"mask names {len(slots)} slots but {len(payload) - 2} bytes follow (need "
-                            f"{8 * len(slots)})")
-    return slots, [_PAIR.unpack_from(payload, 2 + 8 * i) for i in range(len(slots))]
+                            f"{per_slot * len(slots)})")
+    return slots
+
+
+def decode_pairs(payload: bytes) -> tuple[list[int], list[tuple[float, float]]]:
+    slots = _slots_of(payload, _PAIR.size)
+    return slots, [_PAIR.unpack_from(payload, 2 + _PAIR.size * i) for i in range(len(slots))]
+
+
+def encode_values(mask: int, values: Sequence[float]) -> bytes:
+    """TORQUE and HOLD payloads: the mask, then one f32 per slot in it (N m, turns)."""
+    return _MASK.pack(mask) + b"".join(_VALUE.pack(v) for v in values)
+
+
+def decode_values(payload: bytes) -> tuple[list[int], list[float]]:
+    slots = _slots_of(payload, _VALUE.size)
+    return slots, [float(_VALUE.unpack_from(payload, 2 + _VALUE.size * i)[0]) for i in range(len(slots))]
 
 
 @dataclass(frozen=True)
@@ -284,9 +304,32 @@ def state_line(motor: int, state: int) -> bytes:
     return f"w axis{motor}.requested_state {state}\n".encode()
 
 
+def torque_line(motor: int, torque_nm: float) -> bytes:
+    """Torque mode at ``torque_nm``: ODrive's ``c`` sets the control mode and the torque in one command."""
+    return f"c {motor} {format_fixed(torque_nm, TORQUE_DECIMALS)}\n".encode()
+
+
+def control_mode_line(motor: int, mode: int) -> bytes:
+    """``controller.config.control_mode``'s setter: position control (3) takes the position estimate as its input
+    (so switching to it moves nothing), torque control (1) keeps ``input_torque``."""
+    return f"w axis{motor}.controller.config.control_mode {mode}\n".encode()
+
+
+def zero_torque_line(motor: int) -> bytes:
+    """No torque feed-forward: the ``p`` lines leave ``input_torque`` as the last ``c`` set it."""
+    return f"w axis{motor}.controller.input_torque 0\n".encode()
+
+
+def hold_line(motor: int, pos_turns: float) -> bytes:
+    """Position control at ``pos_turns``, with no velocity or torque feed-forward."""
+    return f"p {motor} {format_fixed(pos_turns, POS_DECIMALS)} 0 0\n".encode()
+
+
 CLEAR_ERRORS_LINE = b"sc\n"
 AXIS_IDLE = 1
 AXIS_CLOSED_LOOP = 8
+CONTROL_TORQUE = 1
+CONTROL_POSITION = 3
 
 
 _NUMBER = re.compile(rb"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")

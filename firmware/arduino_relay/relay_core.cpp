@@ -150,17 +150,44 @@ size_t format_fixed(float value, uint8_t decimals, char* out) {
   return n + decimals;
 }
 
-size_t setpoint_line(uint8_t motor, float pos_turns, float vel_turns_s, char* out) {
-  size_t n = 0;
-  out[n++] = 'p';
-  out[n++] = ' ';
+namespace {
+
+size_t put_text(const char* text, char* out) {
+  size_t n = strlen(text);
+  memcpy(out, text, n);
+  return n;
+}
+
+// "<command> <motor>", the start of every motor command.
+size_t command(char name, uint8_t motor, char* out) {
+  out[0] = name;
+  out[1] = ' ';
+  out[2] = static_cast<char>('0' + motor);
+  return 3;
+}
+
+// "w axis<motor><property>", the start of every property write.
+size_t axis_property(uint8_t motor, const char* property, char* out) {
+  size_t n = put_text("w axis", out);
   out[n++] = static_cast<char>('0' + motor);
-  out[n++] = ' ';
-  size_t w = format_fixed(pos_turns, POS_DECIMALS, out + n);
+  return n + put_text(property, out + n);
+}
+
+// " <value>" with `decimals` digits; 0 when it cannot be printed.
+size_t put_value(float value, uint8_t decimals, char* out) {
+  out[0] = ' ';
+  size_t w = format_fixed(value, decimals, out + 1);
+  return w ? w + 1 : 0;
+}
+
+}  // namespace
+
+size_t setpoint_line(uint8_t motor, float pos_turns, float vel_turns_s, char* out) {
+  size_t n = command('p', motor, out);
+  size_t w = put_value(pos_turns, POS_DECIMALS, out + n);
   if (!w) return 0;
   n += w;
-  out[n++] = ' ';
-  w = format_fixed(vel_turns_s, VEL_DECIMALS, out + n);
+  w = put_value(vel_turns_s, VEL_DECIMALS, out + n);
   if (!w) return 0;
   n += w;
   out[n++] = '\n';
@@ -168,25 +195,42 @@ size_t setpoint_line(uint8_t motor, float pos_turns, float vel_turns_s, char* ou
 }
 
 size_t poll_line(uint8_t motor, char* out) {
-  out[0] = 'f';
-  out[1] = ' ';
-  out[2] = static_cast<char>('0' + motor);
-  out[3] = '\n';
-  return 4;
+  size_t n = command('f', motor, out);
+  out[n++] = '\n';
+  return n;
 }
 
 size_t state_line(uint8_t motor, uint8_t state, char* out) {
-  static const char head[] = "w axis";
-  static const char middle[] = ".requested_state ";
-  size_t n = 0;
-  memcpy(out, head, sizeof head - 1);
-  n += sizeof head - 1;
-  out[n++] = static_cast<char>('0' + motor);
-  memcpy(out + n, middle, sizeof middle - 1);
-  n += sizeof middle - 1;
+  size_t n = axis_property(motor, ".requested_state ", out);
   n += put_uint(state, out + n);
   out[n++] = '\n';
   return n;
+}
+
+size_t torque_line(uint8_t motor, float torque_nm, char* out) {
+  size_t n = command('c', motor, out);
+  size_t w = put_value(torque_nm, TORQUE_DECIMALS, out + n);
+  if (!w) return 0;
+  n += w;
+  out[n++] = '\n';
+  return n;
+}
+
+size_t control_mode_line(uint8_t motor, uint8_t mode, char* out) {
+  size_t n = axis_property(motor, ".controller.config.control_mode ", out);
+  n += put_uint(mode, out + n);
+  out[n++] = '\n';
+  return n;
+}
+
+size_t zero_torque_line(uint8_t motor, char* out) { return axis_property(motor, ".controller.input_torque 0\n", out); }
+
+size_t hold_line(uint8_t motor, float pos_turns, char* out) {
+  size_t n = command('p', motor, out);
+  size_t w = put_value(pos_turns, POS_DECIMALS, out + n);
+  if (!w) return 0;
+  n += w;
+  return n + put_text(" 0 0\n", out + n);
 }
 
 bool parse_feedback_line(const char* line, size_t n, float* pos, float* vel) {
@@ -260,24 +304,30 @@ void RelayCore::poll_slot(uint8_t slot) {
   to_board_text(board_of(slot), line, poll_line(motor_of(slot), line));
 }
 
-bool RelayCore::handle_setpoint(const Frame& frame) {
+bool RelayCore::slot_payload(const Frame& frame, uint8_t per_slot, uint16_t* mask) {
   if (frame.len < 2) return false;
-  uint16_t mask = get_u16(frame.payload);
-  if (mask >> SLOTS) return false;
+  *mask = get_u16(frame.payload);
+  if (*mask >> SLOTS) return false;
   uint8_t count = 0;
-  for (uint8_t s = 0; s < SLOTS; ++s) count += (mask >> s) & 1;
-  if (frame.len != 2 + 8 * count) return false;
+  for (uint8_t s = 0; s < SLOTS; ++s) count = static_cast<uint8_t>(count + ((*mask >> s) & 1));
+  return frame.len == 2 + per_slot * count;
+}
+
+bool RelayCore::handle_setpoint(const Frame& frame) {
+  uint16_t mask;
+  if (!slot_payload(frame, 8, &mask)) return false;
   uint16_t polled = 0;
   uint8_t k = 0;
   for (uint8_t s = 0; s < SLOTS; ++s) {
     if (!((mask >> s) & 1)) continue;
     const uint8_t* pair = frame.payload + 2 + 8 * k++;
     if (!wired(s)) continue;
+    polled |= static_cast<uint16_t>(1u << s);
+    if ((torque_mask >> s) & 1) continue;  // `p` would switch it back to position control: polled only
     char line[40];
     size_t n = setpoint_line(motor_of(s), get_f32(pair), get_f32(pair + 4), line);
     if (!n) return false;  // a value no `p` line can carry: the host broke its limits
     to_board_text(board_of(s), line, n);
-    polled |= static_cast<uint16_t>(1u << s);
   }
   // One `f` per board: the first slot after the one polled last, else the board's first slot (round robin).
   for (uint8_t b = 0; b < boards_; ++b) {
@@ -295,11 +345,45 @@ bool RelayCore::handle_setpoint(const Frame& frame) {
   return true;
 }
 
+bool RelayCore::handle_mode(const Frame& frame) {
+  uint16_t mask;
+  if (!slot_payload(frame, 4, &mask)) return false;
+  bool pull = frame.type == TORQUE;
+  char line[MAX_MODE_LINE];
+  // Every value printed before any line is queued: a frame is refused whole, never half done.
+  for (uint8_t k = 0; 2 + 4 * k < frame.len; ++k) {
+    float value = get_f32(frame.payload + 2 + 4 * k);
+    if (!(pull ? torque_line(0, value, line) : hold_line(0, value, line))) return false;
+  }
+  uint16_t done = 0;
+  uint8_t k = 0;
+  for (uint8_t s = 0; s < SLOTS; ++s) {
+    if (!((mask >> s) & 1)) continue;
+    float value = get_f32(frame.payload + 2 + 4 * k++);
+    if (!wired(s)) continue;
+    uint8_t b = board_of(s), m = motor_of(s);
+    if (pull) {
+      to_board_text(b, line, torque_line(m, value, line));
+    } else {
+      to_board_text(b, line, control_mode_line(m, CONTROL_POSITION, line));
+      to_board_text(b, line, hold_line(m, value, line));
+    }
+    done |= static_cast<uint16_t>(1u << s);
+  }
+  torque_mask = pull ? static_cast<uint16_t>(torque_mask | done) : static_cast<uint16_t>(torque_mask & ~done);
+  ack(frame);
+  return true;
+}
+
 void RelayCore::handle(const Frame& frame) {
   bool ok = true;
   switch (frame.type) {
     case SETPOINT:
       ok = handle_setpoint(frame);
+      break;
+    case TORQUE:
+    case HOLD:
+      ok = handle_mode(frame);
       break;
     case POLL:
     case ARM:
@@ -318,16 +402,23 @@ void RelayCore::handle(const Frame& frame) {
         break;
       }
       bool arm = frame.type == ARM;
-      char line[40];
+      char line[MAX_MODE_LINE];
       if (arm) {
         for (uint8_t b = 0; b < boards_; ++b)
           if ((slots >> (b * MOTORS_PER_BOARD)) & 0x3) to_board_text(b, "sc\n", 3);
         tripped = false;
       }
-      for (uint8_t s = 0; s < SLOTS; ++s)
-        if ((slots >> s) & 1)
-          to_board_text(board_of(s), line, state_line(motor_of(s), arm ? AXIS_CLOSED_LOOP : AXIS_IDLE, line));
+      for (uint8_t s = 0; s < SLOTS; ++s) {
+        if (!((slots >> s) & 1)) continue;
+        uint8_t b = board_of(s), m = motor_of(s);
+        if (arm) {  // a motor idled while it pulled is never armed pulling
+          to_board_text(b, line, zero_torque_line(m, line));
+          to_board_text(b, line, control_mode_line(m, CONTROL_POSITION, line));
+        }
+        to_board_text(b, line, state_line(m, arm ? AXIS_CLOSED_LOOP : AXIS_IDLE, line));
+      }
       armed_mask = arm ? static_cast<uint16_t>(armed_mask | slots) : static_cast<uint16_t>(armed_mask & ~slots);
+      torque_mask = static_cast<uint16_t>(torque_mask & ~slots);
       ack(frame);
       break;
     }
@@ -398,10 +489,11 @@ void RelayCore::flush_feedback() {
 }
 
 void RelayCore::trip() {
-  char line[40];
+  char line[MAX_MODE_LINE];
   for (uint8_t b = 0; b < boards_; ++b)
     for (uint8_t m = 0; m < MOTORS_PER_BOARD; ++m) to_board_text(b, line, state_line(m, AXIS_IDLE, line));
   armed_mask = 0;
+  torque_mask = 0;
   tripped = true;
   error(WATCHDOG, NO_BOARD, 0);
 }

@@ -19,6 +19,7 @@ const uint8_t MAX_PAYLOAD = 2 + SLOTS * 8;
 const uint8_t MAX_FRAME = HEADER + MAX_PAYLOAD + CRC_BYTES;
 const uint8_t POS_DECIMALS = 4;
 const uint8_t VEL_DECIMALS = 3;
+const uint8_t TORQUE_DECIMALS = 4;
 const uint16_t MAX_LINE = 256;
 const uint32_t REPLY_TIMEOUT_MS = 10;
 const uint32_t HEARTBEAT_PERIOD_MS = 100;
@@ -27,8 +28,8 @@ const uint8_t NO_BOARD = 0xFF;
 const uint8_t MAX_PENDING = 4;  // unanswered `f` polls per board
 
 enum FrameType : uint8_t {
-  SETPOINT = 0x01, POLL = 0x02, ARM = 0x03, IDLE = 0x04, CONFIG = 0x05, HEARTBEAT = 0x06,
-  FEEDBACK = 0x81, ACK = 0x82, ERROR = 0x83,
+  SETPOINT = 0x01, POLL = 0x02, ARM = 0x03, IDLE = 0x04, CONFIG = 0x05, HEARTBEAT = 0x06, TORQUE = 0x07,
+  HOLD = 0x08, FEEDBACK = 0x81, ACK = 0x82, ERROR = 0x83,
 };
 
 enum ErrorCode : uint8_t { BAD_FRAME = 1, BOARD_TIMEOUT = 2, BOARD_REPLY = 3, WATCHDOG = 4, NOT_WIRED = 5 };
@@ -37,6 +38,9 @@ const uint8_t FLAG_ARMED = 0x01;
 const uint8_t FLAG_WATCHDOG_TRIPPED = 0x02;
 const uint8_t AXIS_IDLE = 1;
 const uint8_t AXIS_CLOSED_LOOP = 8;
+const uint8_t CONTROL_TORQUE = 1;
+const uint8_t CONTROL_POSITION = 3;
+const size_t MAX_MODE_LINE = 48;  // the longest line below: "w axis0.controller.config.control_mode 3\n" is 41
 
 uint16_t crc16(const uint8_t* data, size_t n, uint16_t crc = 0xFFFF);
 
@@ -76,6 +80,15 @@ size_t format_fixed(float value, uint8_t decimals, char* out);
 size_t setpoint_line(uint8_t motor, float pos_turns, float vel_turns_s, char* out);
 size_t poll_line(uint8_t motor, char* out);
 size_t state_line(uint8_t motor, uint8_t state, char* out);
+// "c <motor> <torque>\n" (ODrive's torque command: it sets torque mode and the torque at once); 0 when unprintable.
+size_t torque_line(uint8_t motor, float torque_nm, char* out);
+// "w axis<motor>.controller.config.control_mode <mode>\n": position control (3) takes the position estimate as its
+// input, so switching to it moves nothing.
+size_t control_mode_line(uint8_t motor, uint8_t mode, char* out);
+// "w axis<motor>.controller.input_torque 0\n": no torque feed-forward (`p` lines leave it as the last `c` set it).
+size_t zero_torque_line(uint8_t motor, char* out);
+// "p <motor> <pos> 0 0\n": position control there, no velocity or torque feed-forward; 0 when unprintable.
+size_t hold_line(uint8_t motor, float pos_turns, char* out);
 // A board's answer to `f <motor>`: exactly "<number> <number>" after trimming whitespace; false otherwise.
 bool parse_feedback_line(const char* line, size_t n, float* pos, float* vel);
 
@@ -95,7 +108,7 @@ class RelayCore final : public FrameSink {
   void on_frame(const Frame& frame) override;
 
   static const size_t HOST_BUFFER = 256;
-  static const size_t BOARD_BUFFER = 160;
+  static const size_t BOARD_BUFFER = 256;  // an ARM of two motors is 207 bytes
   uint8_t to_host[HOST_BUFFER];
   size_t to_host_len = 0;
   uint8_t to_board[BOARDS][BOARD_BUFFER];
@@ -103,6 +116,7 @@ class RelayCore final : public FrameSink {
   uint16_t overflows = 0;  // bytes dropped because a buffer was full (the caller drained too late)
 
   uint16_t armed_mask = 0;  // slots in closed loop, as far as the relay asked
+  uint16_t torque_mask = 0;  // slots in torque mode: SETPOINT writes them no `p` line, only polls them
   bool tripped = false;
   uint16_t watchdog_ms = DEFAULT_WATCHDOG_MS;
   uint16_t host_seq_gaps = 0;
@@ -121,7 +135,10 @@ class RelayCore final : public FrameSink {
   };
 
   void handle(const Frame& frame);
+  // A payload of a slot mask and `per_slot` bytes for each slot in it; false when malformed.
+  bool slot_payload(const Frame& frame, uint8_t per_slot, uint16_t* mask);
   bool handle_setpoint(const Frame& frame);
+  bool handle_mode(const Frame& frame);
   bool wired(uint8_t slot);
   void send(uint8_t type, const uint8_t* payload, uint8_t len);
   void error(uint8_t code, uint8_t board, uint8_t motor);

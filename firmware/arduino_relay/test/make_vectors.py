@@ -9,6 +9,8 @@ script writes now, so the file and the Python side cannot drift apart; the C++ t
     crc    DATA CRC                                   CRC-16/CCITT-FALSE of DATA
     frame  SEQ TYPE PAYLOAD FRAME                     encode_frame(SEQ, TYPE, PAYLOAD) == FRAME
     pline  MOTOR POS VEL LINE                         the ASCII `p` line for a setpoint
+    tline  MOTOR TORQUE LINE                          the ASCII `c` line for a torque ("-": refused)
+    hline  MOTOR POS LINE                             the ASCII `p` line that holds a position ("-": refused)
     fline  LINE POS VEL                               a board's `f` reply and the f32 values it parses to
     fbad   LINE                                       a reply that must be refused
     stream BYTES CRC_ERRORS FRAMES                    bytes fed to a parser: CRC errors, frames (seq:type:payload,..)
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import struct
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from tether.daemon.sim.relay import RelayCore
 from tether.daemon.transports import relay_protocol as rp
@@ -37,6 +39,15 @@ def h(data: bytes) -> str:
 POSITIONS = [0.0, 1.0, -1.0, 96.0, -96.0, 12.34565, -0.00004, 0.00005, -0.00005, 0.00015, 123.45675, -2047.99995,
              99999.9999, 1e-9, -1e-9, 3.14159265, 1234.5]
 VELOCITIES = [0.0, 8.0, -8.0, 0.0005, -0.0005, 0.0015, 12.3456, -32.768, 1000.0, -0.0004]
+#: N m: printer9's 10 N on a 20 mm drum, the roundings, and what no line can carry.
+TORQUES = [0.0, -0.2, 0.2, -0.19999, -0.00005, 0.00005, -1.23455, 12.5, -3e5, float("nan"), float("inf")]
+
+
+def refusable(line: Callable[[int, float], bytes], motor: int, value: float) -> str:
+    try:
+        return line(motor, value).hex()
+    except rp.ProtocolError:
+        return "-"
 
 
 def vectors() -> Iterator[str]:
@@ -54,6 +65,8 @@ def vectors() -> Iterator[str]:
         (13, rp.FrameType.ACK, rp.encode_ack(7, rp.FrameType.ARM)),
         (14, rp.FrameType.ERROR, rp.RelayError(rp.ErrorCode.BOARD_TIMEOUT, 3, 1).encode()),
         (15, rp.FrameType.HEARTBEAT, rp.RelayHeartbeat(rp.ARMED, 3, 513).encode()),
+        (16, rp.FrameType.TORQUE, rp.encode_values(0x1FF, [-0.2] * 9)),
+        (17, rp.FrameType.HOLD, rp.encode_values(0b101, [1.5, -96.0])),
     ]
     for seq, ftype, payload in frames:
         yield f"frame {seq} {int(ftype)} {h(payload)} {rp.encode_frame(seq, ftype, payload).hex()}"
@@ -61,6 +74,12 @@ def vectors() -> Iterator[str]:
         vel = VELOCITIES[i % len(VELOCITIES)]
         p, v = struct.unpack("<ff", struct.pack("<ff", pos, vel))
         yield f"pline {i % 2} {f32hex(p)} {f32hex(v)} {rp.setpoint_line(i % 2, p, v).hex()}"
+    for i, torque in enumerate(TORQUES):
+        t = struct.unpack("<f", struct.pack("<f", torque))[0]
+        yield f"tline {i % 2} {f32hex(t)} {refusable(rp.torque_line, i % 2, t)}"
+    for i, pos in enumerate([*POSITIONS, 3e5, float("nan")]):
+        p = struct.unpack("<f", struct.pack("<f", pos))[0]
+        yield f"hline {i % 2} {f32hex(p)} {refusable(rp.hold_line, i % 2, p)}"
     for line in [b"1.234375 0.000000\r\n", b"-96.000000 8.000000\r\n", b"0.5 -0.25\r\n", b"12 3\n",
                  b"-0.000001 123456.789\r\n"]:
         pos, vel = rp.parse_feedback_line(line)
@@ -91,9 +110,31 @@ def vectors() -> Iterator[str]:
         rp.encode_frame(5, rp.FrameType.IDLE, rp.encode_mask(0x3FF)),
         rp.encode_frame(6, rp.FrameType.POLL, rp.encode_mask(0b110)),
     ]
-    for frame in routed:
-        lines = core.from_host(frame, now_ms=0)
-        yield "route " + frame.hex() + " " + " ".join(h(lines.get(b, b"")) for b in range(rp.BOARDS))
+    # Torque mode, on a fresh relay (no poll pending): ARM puts each motor in position control without torque
+    # feed-forward before closed loop. Slots 0-2 pull: a setpoint writes them no `p` line but still polls them;
+    # HOLD gives 0 and 1 back, 2 still pulls; a torque no `c` line can carry refuses its whole frame (slot 3 is
+    # not put in torque mode either); ARM and IDLE end torque mode too.
+    torque = [
+        rp.encode_frame(0, rp.FrameType.ARM, rp.encode_mask(0b1111)),
+        rp.encode_frame(1, rp.FrameType.TORQUE, rp.encode_values(0b111, [-0.2, -0.25, -0.19999])),
+        rp.encode_frame(2, rp.FrameType.SETPOINT, rp.encode_pairs(0x1FF, [(i + 0.25, 0.0) for i in range(9)])),
+        rp.encode_frame(3, rp.FrameType.HOLD, rp.encode_values(0b011, [0.25, 1.25])),
+        rp.encode_frame(4, rp.FrameType.SETPOINT, rp.encode_pairs(0b1111, [(i + 0.5, 0.0) for i in range(4)])),
+        rp.encode_frame(5, rp.FrameType.TORQUE, rp.encode_values(0b1100, [-0.2, float("nan")])),
+        rp.encode_frame(6, rp.FrameType.SETPOINT, rp.encode_pairs(0b1100, [(2.0, 0.0), (3.0, 0.0)])),
+        rp.encode_frame(7, rp.FrameType.ARM, rp.encode_mask(0b0100)),
+        rp.encode_frame(8, rp.FrameType.SETPOINT, rp.encode_pairs(0b0100, [(2.75, 0.0)])),
+        rp.encode_frame(9, rp.FrameType.TORQUE, rp.encode_values(0b1000, [-0.2])),
+        rp.encode_frame(10, rp.FrameType.IDLE, rp.encode_mask(0b1000)),
+        rp.encode_frame(11, rp.FrameType.SETPOINT, rp.encode_pairs(0b1000, [(3.5, 0.0)])),
+    ]
+    for frames in (routed, torque):
+        if frames is torque:
+            yield "reset"
+            core = RelayCore(boards=rp.BOARDS)
+        for frame in frames:
+            lines = core.from_host(frame, now_ms=0)
+            yield "route " + frame.hex() + " " + " ".join(h(lines.get(b, b"")) for b in range(rp.BOARDS))
 
 
 if __name__ == "__main__":

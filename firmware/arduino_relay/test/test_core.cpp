@@ -122,6 +122,15 @@ static void run_vectors(const char* path) {
       size_t n = setpoint_line(static_cast<uint8_t>(motor), f32(pos), f32(vel), out);
       std::string got = hex(reinterpret_cast<uint8_t*>(out), n);
       CHECK(got == want, "p line for %s %s: got '%.*s'", pos.c_str(), vel.c_str(), static_cast<int>(n), out);
+    } else if (kind == "tline" || kind == "hline") {
+      unsigned motor;
+      std::string value, want;
+      in >> motor >> value >> want;
+      char out[64];
+      size_t n = kind == "tline" ? torque_line(static_cast<uint8_t>(motor), f32(value), out)
+                                 : hold_line(static_cast<uint8_t>(motor), f32(value), out);
+      std::string got = hex(reinterpret_cast<uint8_t*>(out), n);
+      CHECK(got == want, "%s for %s: got '%.*s'", kind.c_str(), value.c_str(), static_cast<int>(n), out);
     } else if (kind == "fline" || kind == "fbad") {
       std::string text, pos, vel;
       in >> text;
@@ -224,6 +233,80 @@ static void test_watchdog(uint32_t start) {
   CHECK(!core.tripped && core.armed_mask == 1, "ARM after a trip did not re-arm");
 }
 
+static Bytes values(uint16_t mask, float value) {
+  Bytes p = {static_cast<uint8_t>(mask & 0xFF), static_cast<uint8_t>(mask >> 8)};
+  for (uint8_t s = 0; s < SLOTS; ++s) {
+    if (!((mask >> s) & 1)) continue;
+    const uint8_t* raw = reinterpret_cast<const uint8_t*>(&value);
+    p.insert(p.end(), raw, raw + 4);
+  }
+  return p;
+}
+
+static bool acked(const std::vector<Frame>& frames, uint8_t seq, uint8_t type) {
+  for (const Frame& f : frames)
+    if (f.type == ACK && f.len == 2 && f.payload[0] == seq && f.payload[1] == type) return true;
+  return false;
+}
+
+// Torque mode: `c` lines, then setpoints that only poll; the watchdog idles the pulling motors, and the ARM after
+// it puts them in position control without torque feed-forward before closed loop, never back to pulling.
+static void test_torque_mode_and_the_watchdog() {
+  RelayCore core;
+  send(core, frame(0, CONFIG, {200, 0}), 0);
+  send(core, frame(1, ARM, {0xFF, 0x01}), 0);
+  for (uint8_t b = 0; b < BOARDS; ++b) drain_board(core, b);
+  drain_host(core);
+  send(core, frame(2, TORQUE, values(0x1FF, -0.2f)), 10);
+  CHECK(acked(drain_host(core), 2, TORQUE), "TORQUE was not acknowledged");
+  CHECK(core.torque_mask == 0x1FF, "torque mask 0x%x", core.torque_mask);
+  CHECK(drain_board(core, 0) == "c 0 -0.2000\nc 1 -0.2000\n", "board 0 was not put in torque mode");
+  for (uint8_t b = 1; b < BOARDS; ++b) drain_board(core, b);
+  send(core, frame(3, SETPOINT, setpoints(0x1FF, 10.0f, 0.5f)), 20);
+  for (uint8_t b = 0; b < BOARDS; ++b) {
+    std::string lines = drain_board(core, b);
+    CHECK(lines == "f 0\n", "board %u in torque mode got '%s' (a `p` line would end torque mode)", b, lines.c_str());
+    const char* reply = "1.500000 0.000000\r\n";
+    core.from_board(b, reinterpret_cast<const uint8_t*>(reply), strlen(reply));
+  }
+  std::vector<Frame> out = drain_host(core);
+  CHECK(out.size() == 1 && out[0].type == FEEDBACK && out[0].len == 2 + 5 * 8, "no feedback while pulling");
+  core.poll(221);
+  CHECK(core.tripped && core.torque_mask == 0 && core.armed_mask == 0, "no trip after 201 ms of silence");
+  for (uint8_t b = 0; b < BOARDS; ++b) {
+    std::string lines = drain_board(core, b);
+    CHECK(lines == "w axis0.requested_state 1\nw axis1.requested_state 1\n", "board %u got '%s'", b, lines.c_str());
+  }
+  send(core, frame(4, ARM, {0x03, 0x00}), 300);
+  CHECK(drain_board(core, 0) == "sc\nw axis0.controller.input_torque 0\nw axis0.controller.config.control_mode 3\n"
+                                "w axis0.requested_state 8\nw axis1.controller.input_torque 0\n"
+                                "w axis1.controller.config.control_mode 3\nw axis1.requested_state 8\n",
+        "ARM did not put the motors in position control before closed loop");
+  send(core, frame(5, SETPOINT, setpoints(0x03, 1.0f, 0.0f)), 300);
+  CHECK(drain_board(core, 0) == "p 0 1.0000 0.000\np 1 2.0000 0.000\nf 1\n", "no setpoints after the re-arm");
+}
+
+static void test_mode_frames_are_checked_whole() {
+  RelayCore core;
+  send(core, frame(0, TORQUE, {0x03, 0x00, 0, 0, 0x80, 0xBF}), 0);  // two slots, one torque
+  float nan = strtof("nan", nullptr);
+  Bytes half = values(0x03, -0.2f);
+  memcpy(half.data() + 6, &nan, 4);
+  send(core, frame(1, TORQUE, half), 0);
+  send(core, frame(2, HOLD, values(0x01, 3e5f)), 0);  // 3e9 units of 1e-4 turn: no `p` line carries it
+  std::vector<Frame> out = drain_host(core);
+  CHECK(out.size() == 3 && out[0].payload[0] == BAD_FRAME && out[1].payload[0] == BAD_FRAME &&
+            out[2].payload[0] == BAD_FRAME, "malformed or unprintable mode frames were not refused");
+  CHECK(drain_board(core, 0).empty() && core.torque_mask == 0, "a refused frame still wrote to the board");
+  send(core, frame(3, TORQUE, values(0x05, -0.2f)), 0);
+  send(core, frame(4, HOLD, values(0x01, 2.5f)), 0);
+  out = drain_host(core);
+  CHECK(acked(out, 3, TORQUE) && acked(out, 4, HOLD), "mode frames were not acknowledged");
+  CHECK(core.torque_mask == 0x04, "HOLD of slot 0 left torque mask 0x%x", core.torque_mask);
+  CHECK(drain_board(core, 0) == "c 0 -0.2000\nw axis0.controller.config.control_mode 3\np 0 2.5000 0 0\n",
+        "HOLD did not hold board 0 motor 0");
+}
+
 static void test_feedback_and_timeouts() {
   RelayCore core;
   send(core, frame(0, SETPOINT, setpoints(0x1FF, 10.0f, 0.5f)), 1000);
@@ -307,6 +390,8 @@ int main(int argc, char** argv) {
   test_watchdog(5000);
   test_watchdog(0xFFFFFF00u);  // millis() wraps after 49.7 days
   test_feedback_and_timeouts();
+  test_torque_mode_and_the_watchdog();
+  test_mode_frames_are_checked_whole();
   test_not_wired_and_bad_frames();
   test_garbage_and_gaps();
   printf("firmware: %d passed, %d failed\n", passed, failed);
