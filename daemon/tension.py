@@ -101,8 +101,8 @@ class Tensioned:
                 continue
             if not transport.TORQUE_MODE:
                 raise NoTorqueMode(f"transport {transport.name} ({transport.kind}) has no torque mode: its cables "
-                                   "cannot be held at a tension (ODrive boards over CAN can: odrive_can)",
-                                   f"transports.{transport.name}.kind")
+                                   "cannot be held at a tension (ODrive boards can, over CAN or the Arduino relay: "
+                                   "odrive_can, arduino_uart)", f"transports.{transport.name}.kind")
             others = [axes.names[int(i)] for i in indices if int(i) not in wanted]
             if others:
                 raise TensionRefused(f"transport {transport.name} also drives {', '.join(others)}, which must not "

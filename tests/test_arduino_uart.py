@@ -19,7 +19,7 @@ from tether.daemon.settings import LinearAxis, load_settings
 from tether.daemon.sim.relay import RelayCore
 from tether.daemon.sim.relay_sim import RelaySimulator
 from tether.daemon.transports import relay_protocol as rp
-from tether.daemon.transports.arduino_uart import ArduinoUartOptions, ArduinoUartTransport
+from tether.daemon.transports.arduino_uart import RETRY_S, ArduinoUartOptions, ArduinoUartTransport
 from tether.daemon.transports.base import AxisBinding, LinkState, TransportError, bound_axes
 from tether.protocol.client import Client
 
@@ -111,6 +111,66 @@ def test_a_host_that_goes_silent_gets_every_motor_idled() -> None:
         assert not any(m for b in sim.boards for m in b.closed_loop)
         assert sim.core.tripped
         assert "watchdog fired" in (t.reason or "")  # and the host hears why, once it listens again
+
+    with_relay(body)
+
+
+async def until(what: str, done: Callable[[], bool], transport: ArduinoUartTransport, position: np.ndarray,
+                timeout: float = 3.0) -> None:
+    """Tick setpoints at ``position`` (the machine does so while tensioned: they follow the encoders) until done."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        assert time.monotonic() < deadline, f"not within {timeout} s: {what} ({transport.reason})"
+        await run_ticks(transport, position, 1)
+
+
+def modes(sim: RelaySimulator) -> set[str]:
+    return {f"{d['state']}/{d['control_mode']}" for d in sim.state()["slots"].values()}
+
+
+def test_torque_mode_pulls_with_the_reel_in_torque_and_setpoints_meanwhile_reach_no_board() -> None:
+    async def body(t: ArduinoUartTransport, sim: RelaySimulator) -> None:
+        at = t.feedback()[0].copy()
+        t.hold_tension(np.full(9, 10.0))
+        await until("torque mode", lambda: modes(sim) == {"CLOSED_LOOP_CONTROL/torque"}, t, at)
+        # 10 N on a 40 mm drum, against the way the cable pays out: c <motor> -0.2000 on every board.
+        np.testing.assert_allclose(np.concatenate([b.torque_nm for b in sim.boards])[:9], -0.2, atol=5e-5)
+        await run_ticks(t, at + 50.0, 50)  # setpoints that would move 50 mm: no `p` line ends torque mode
+        assert modes(sim) == {"CLOSED_LOOP_CONTROL/torque"}
+        np.testing.assert_allclose(t.feedback()[0], at, atol=1e-6)  # no true machine: the winches just hold
+        t.hold_position(at + 1.0)
+        await until("position control", lambda: modes(sim) == {"CLOSED_LOOP_CONTROL/position"}, t, at + 1.0)
+        await until("held where HOLD said", lambda: bool(np.allclose(t.feedback()[0], at + 1.0, atol=0.007)), t,
+                    at + 1.0)
+        assert [b.torque_nm.tolist() for b in sim.boards[:4]] == [[0.0, 0.0]] * 4  # no torque feed-forward left
+        assert t.state is LinkState.ACTIVE and t._mode_change is not None and t._mode_change.done()
+
+    with_relay(body)
+
+
+def test_a_relay_that_does_not_acknowledge_torque_mode_faults_the_link() -> None:
+    async def body(t: ArduinoUartTransport, sim: RelaySimulator) -> None:
+        at = t.feedback()[0].copy()
+        sim.mute(rp.FrameType.ACK)
+        started = time.monotonic()
+        t.hold_tension(np.full(9, 10.0))
+        reason = await until_faulted(t, at)
+        assert reason == f"winches: the relay on {t.opts.port} did not acknowledge torque mode within 0.6 s"
+        assert time.monotonic() - started >= 0.6  # not before: asked again every 0.25 s meanwhile
+        assert modes(sim) == {"CLOSED_LOOP_CONTROL/torque"}  # it did get there: what the link lost was the ACK
+
+    with_relay(body, open_timeout_s=0.6)
+
+
+def test_an_estop_while_torque_mode_is_unacknowledged_asks_for_it_no_more() -> None:
+    async def body(t: ArduinoUartTransport, sim: RelaySimulator) -> None:
+        sim.mute(rp.FrameType.ACK)
+        t.hold_tension(np.full(9, 10.0))
+        t.estop()
+        end = time.monotonic() + 3 * RETRY_S  # what the transport would have asked again in that time
+        while time.monotonic() < end:
+            await asyncio.sleep(0.01)
+            assert sim.core.torque == 0 and modes(sim) == {"IDLE/torque"}, "TORQUE was sent again after the e-stop"
 
     with_relay(body)
 

@@ -15,6 +15,7 @@ import can
 import numpy as np
 import pytest
 
+from tether.daemon.plugins import transport_class
 from tether.daemon.settings import load_settings
 from tether.daemon.sim.cable_truth import TrueMachine
 from tether.daemon.sim.odrive_can import OdriveCanSimulator
@@ -87,14 +88,22 @@ def test_torque_mode_reads_the_true_cables_tight_at_their_tension() -> None:
     assert read_mm[2] - free == pytest.approx(12.5, abs=1e-3)
 
 
-def test_a_truth_without_the_gcode_planner_or_with_unknown_cables_is_refused() -> None:
-    with pytest.raises(TransportError, match="truth: truth names cables the planner does not have: cable10"):
-        simulator({"zero_offset_mm": {"cable10": 1.0}})
-    settings = load_settings(CONFIG)
-    options = OdriveCanOptions.model_validate({**settings.transports["winches"].options, "truth": {}})
+@pytest.mark.parametrize("config", [CONFIG, CONFIG.parent / "printer9.toml"], ids=["odrive_can", "arduino_uart"])
+def test_a_truth_without_the_gcode_planner_or_with_unknown_cables_is_refused(config: Path) -> None:
+    settings = load_settings(config)
+    section = settings.transports["winches"]
+    cls = transport_class(section.kind)
     axes = [b for _, b in bound_axes(settings.axes, "winches")]
+    unknown = cls.Options.model_validate({**section.options, "truth": {"zero_offset_mm": {"cable10": 1.0}}})
+    with pytest.raises(TransportError, match=r"^transports\.winches\.options\.truth: truth names cables the "
+                                             "planner does not have: cable10$"):
+        cls.simulator("winches", unknown, axes, settings)
+    options = cls.Options.model_validate({**section.options, "truth": {}})
     with pytest.raises(TransportError, match="a true machine needs the G-code planner's settings"):
-        OdriveCanTransport.simulator("winches", options, axes, None)
+        cls.simulator("winches", options, axes, None)
+    with pytest.raises(ValueError, match=r"^winches: a true machine needs every cable on this transport \(cable9 "
+                                         r"are not\)$"):
+        cls.simulator("winches", options, axes[:8], settings)
 
 
 def test_the_transport_holds_tension_then_position_without_moving() -> None:

@@ -5,6 +5,10 @@ twin) forwards ODrive ASCII to simulated boards (``ODriveAsciiBoard``) that foll
 The path handed out is a symlink to the pty, so that a test can make the device vanish (the pty closes, as when
 the USB cable is pulled) and come back under the same name. Fault injection: heartbeats that stop, garbled
 bytes on either wire and dropped frames on the relay -> host wire.
+
+With a true cable machine (``options.truth``, ``cable_truth.TorqueWinches``), a motor in closed loop and torque
+control reels its cable tight at the tension its torque makes, as the ODrive CAN simulator's do, and its ``f``
+replies read the cable's length there.
 """
 
 from __future__ import annotations
@@ -20,11 +24,14 @@ import time
 import tty
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from tether.daemon.sim.cable_truth import TorqueWinches
 from tether.daemon.sim.odrive_ascii import ODriveAsciiBoard
 from tether.daemon.sim.relay import RelayCore
+from tether.daemon.transports import cansimple as cs
 from tether.daemon.transports import relay_protocol as rp
 from tether.daemon.transports.arduino_uart import ArduinoUartOptions, relay_slots
 from tether.daemon.transports.base import AxisBinding, Simulator
@@ -32,6 +39,8 @@ from tether.daemon.transports.units import TurnsMap
 
 #: How often the relay's clock runs when no byte arrives (timeouts, watchdog, heartbeats).
 POLL_PERIOD_S = 0.002
+#: What the sketch reads from the host a pass of its loop, before it hands the boards their lines.
+HOST_READ_BYTES = 64
 
 
 class RelaySimulator(Simulator):
@@ -67,10 +76,12 @@ class RelaySimulator(Simulator):
         return f"relay: {self.FAULTS[fault]}" + (f" ({share:g})" if fault in ("drop", "garble") else "")
 
     def __init__(self, options: ArduinoUartOptions, axes: Sequence[AxisBinding], *, time_constant_s: float = 0.005,
-                 speed_margin: float = 1.5, seed: int = 0) -> None:
+                 speed_margin: float = 1.5, seed: int = 0, winches: TorqueWinches | None = None) -> None:
         self.options = options
         boards = len(options.board_baud)
         slots = relay_slots("relay simulator", axes, boards)
+        self.slots = slots
+        self.winches = winches
         turns = TurnsMap(axes)
         home, _ = turns.to_turns(np.array([a.settings.limits().home for a in axes]), np.zeros(len(axes)))
         speed = np.array([a.settings.limits().max_speed * a.settings.turns_per_unit() for a in axes]) * speed_margin
@@ -79,6 +90,7 @@ class RelaySimulator(Simulator):
         position[slots], max_speed[slots] = home, speed
         self.boards = [ODriveAsciiBoard(list(position[2 * b:2 * b + 2]), list(max_speed[2 * b:2 * b + 2]),
                                         time_constant_s) for b in range(boards)]
+        self.motor_of = [(self.boards[s // rp.MOTORS_PER_BOARD], s % rp.MOTORS_PER_BOARD) for s in slots]
         self.core = RelayCore(boards)
         self.folder = Path(tempfile.mkdtemp(prefix="tether-relay-"))
         self.path = self.folder / "ttyRELAY"
@@ -173,14 +185,43 @@ class RelaySimulator(Simulator):
             garbled = bytearray(data)
             garbled[self.random.randrange(len(garbled))] ^= 1 << self.random.randrange(8)
             data = bytes(garbled)
-        self._to_boards(self.core.from_host(data, _ms(now)), now)
+        for start in range(0, len(data), HOST_READ_BYTES):  # the relay's buffers hold what one pass reads
+            self._to_boards(self.core.from_host(data[start:start + HOST_READ_BYTES], _ms(now)), now)
         self._flush()
 
     def _to_boards(self, lines: dict[int, bytes], now: float) -> None:
+        self._advance(now)
         for index, data in lines.items():
             reply = self.boards[index].receive(data, now)
             if reply:
                 self.core.from_board(index, reply)
+
+    def _advance(self, now: float) -> None:
+        """Every board's motors up to ``now``; then the winches in torque control pull on the true machine."""
+        for board in self.boards:
+            board.advance(now)
+        if self.winches is None:
+            return
+        pulling = np.array([bool(board.pulling()[m]) for board, m in self.motor_of])
+        moved = self.winches.pull(self._positions(), np.array([board.torque_nm[m] for board, m in self.motor_of]),
+                                  pulling)
+        for (board, m), turns, pulls in zip(self.motor_of, moved.tolist(), pulling.tolist(), strict=True):
+            if pulls:
+                board.motors.position[m] = board.target[m] = turns
+                board.motors.velocity[m] = 0.0
+
+    def _positions(self) -> np.ndarray:
+        return np.array([board.motors.position[m] for board, m in self.motor_of])
+
+    def state(self) -> dict[str, Any]:
+        """The true effector (None without a truth) and each slot's axis state and control mode."""
+        self._advance(time.monotonic())
+        effector = None if self.winches is None else self.winches.effector_mm(self._positions())
+        return {"effector_mm": None if effector is None else [float(v) for v in effector],
+                "slots": {str(slot): {"state": cs.state_name(cs.AxisState.CLOSED_LOOP_CONTROL if board.closed_loop[m]
+                                                             else cs.AxisState.IDLE),
+                                      "control_mode": cs.ControlMode(board.control_mode[m]).name.lower()}
+                          for slot, (board, m) in zip(self.slots, self.motor_of, strict=True)}}
 
     async def _clock(self) -> None:
         while True:

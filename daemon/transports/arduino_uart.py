@@ -9,6 +9,11 @@ Faults (the machine then stops in a controlled way): the port vanishing, CRC err
 those the relay counts in its heartbeats) beyond ``max_link_errors`` in ``error_window_s``, no FEEDBACK while
 setpoints flow, no relay heartbeat, a heartbeat that says the motors are no longer armed, and any ERROR frame
 from the relay (decoded, naming the board, motor and axis).
+
+Torque mode (calibration's collect): TORQUE holds every axis at a torque (``c`` on the boards), HOLD brings them
+back to position control holding a position; each is sent again every RETRY_S until the relay acknowledges it,
+and faults the link when it does not within ``open_timeout_s``. Setpoints keep going out every tick meanwhile,
+for the feedback they bring: the relay writes no ``p`` line to a motor in torque mode (it would end torque mode).
 """
 
 from __future__ import annotations
@@ -19,16 +24,18 @@ import logging
 import time
 from collections import deque
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import serial
 import serial_asyncio
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from tether.daemon.settings import Settings
+from tether.daemon.settings import AxisSettings, Settings
+from tether.daemon.sim.truth_options import TruthOptions
 from tether.daemon.transports import relay_protocol as rp
 from tether.daemon.transports.base import AxisBinding, LinkState, Simulator, Transport, TransportError, WireBudget
-from tether.daemon.transports.units import TurnsMap
+from tether.daemon.transports.units import TurnsMap, turns_device
 from tether.planners.base import FloatArray
 
 log = logging.getLogger(__name__)
@@ -61,8 +68,11 @@ class ArduinoUartOptions(BaseModel):
                                       "arrives for this long")
     max_link_errors: int = Field(10, ge=0, description="CRC errors plus lost frames tolerated per error window")
     error_window_s: float = Field(1.0, gt=0.0)
-    open_timeout_s: float = Field(3.0, gt=0.0, description="how long each start-up step may wait for the relay "
-                                  "(opening the MEGA's USB port resets it: its bootloader takes about a second)")
+    open_timeout_s: float = Field(3.0, gt=0.0, description="how long each start-up step, and each switch to "
+                                  "or from torque mode, may wait for the relay (opening the MEGA's USB port resets "
+                                  "it: its bootloader takes about a second)")
+    truth: TruthOptions | None = Field(None, description="tetherd --sim only: the simulated cable machine differs "
+                                       "from the settings so (its anchors, zeros, stiffness, encoder noise)")
 
     @model_validator(mode="after")
     def _heartbeat_feeds_watchdog(self) -> ArduinoUartOptions:
@@ -108,6 +118,7 @@ class _Link(asyncio.Protocol):
 
 class ArduinoUartTransport(Transport):
     Options = ArduinoUartOptions
+    TORQUE_MODE = True
 
     def __init__(self, name: str, options: BaseModel, axes: Sequence[AxisBinding]) -> None:
         super().__init__(name, options, axes)
@@ -126,6 +137,7 @@ class ArduinoUartTransport(Transport):
         self._protocol: _Link | None = None
         self.seq = 0
         self._monitor: asyncio.Task[None] | None = None
+        self._mode_change: asyncio.Task[None] | None = None  # TORQUE or HOLD, sent until acknowledged
         self._reset_link_state()
 
     @property
@@ -196,33 +208,39 @@ class ArduinoUartTransport(Transport):
             await self.open()
             return
         await self._stop_monitor()
+        self._cancel_mode_change()
         self.state = LinkState.OPENING
         self.reason = None
         self._reset_link_state()
         await self._arm()
 
-    async def _request(self, ftype: rp.FrameType, payload: bytes, what: str) -> None:
-        """Send a frame the relay acknowledges, again every RETRY_S until it does (a MEGA whose port was just
-        opened is still in its bootloader and drops what it hears)."""
+    def _send_acked(self, ftype: rp.FrameType, payload: bytes) -> asyncio.Future[None]:
+        """Send a frame the relay acknowledges; the future is done when it does."""
+        future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._acks[self.seq] = future
+        self._send(ftype, payload)
+        return future
+
+    async def _request(self, ftype: rp.FrameType, payload: bytes, what: str,
+                       first: asyncio.Future[None] | None = None, starting: bool = True) -> None:
+        """Send a frame the relay acknowledges (``first``: already sent), again every RETRY_S until it does (a MEGA
+        whose port was just opened is still in its bootloader and drops what it hears)."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.opts.open_timeout_s
-        waiting: list[asyncio.Future[None]] = []
+        waiting = [first if first is not None else self._send_acked(ftype, payload)]
         while True:
-            future: asyncio.Future[None] = loop.create_future()
-            self._acks[self.seq] = future
-            waiting.append(future)
-            self._send(ftype, payload)
             done, _ = await asyncio.wait(waiting, timeout=min(RETRY_S, max(0.0, deadline - loop.time())),
                                          return_when=asyncio.FIRST_COMPLETED)
             if done or self._link is None or loop.time() >= deadline:
                 break
+            waiting.append(self._send_acked(ftype, payload))
         for future in waiting:
             future.cancel()
         self._check_not_failed()
         if not done:
+            hint = f" (is the relay firmware running at {self.opts.baud} baud?)" if starting else ""
             raise TransportError(f"{self.name}: the relay on {self.opts.port} did not acknowledge {what} within "
-                                 f"{self.opts.open_timeout_s:g} s (is the relay firmware running at "
-                                 f"{self.opts.baud} baud?)")
+                                 f"{self.opts.open_timeout_s:g} s{hint}")
 
     async def _read_positions(self) -> None:
         self._feedback_waiter = asyncio.get_running_loop().create_future()
@@ -251,6 +269,7 @@ class ArduinoUartTransport(Transport):
 
     async def close(self) -> None:
         await self._stop_monitor()
+        self._cancel_mode_change()
         if self._link is not None and not self._link.is_closing():
             self._send(rp.FrameType.IDLE, self.mask_bytes)  # leave the motors safe
         await self._drop_link()
@@ -291,8 +310,45 @@ class ArduinoUartTransport(Transport):
     def feedback(self) -> tuple[FloatArray, FloatArray]:
         return self.position, self.velocity
 
+    # ----- torque mode (calibration) --------------------------------------------------------------------------
+
+    def hold_tension(self, tensions_n: FloatArray) -> None:
+        """Every winch holds its cable at ``tensions_n`` (N) in torque mode (``TurnsMap.reel_in_torque_nm``: the
+        torque toward reeling in); ``hold_position`` goes back."""
+        torque_nm = self.turns.reel_in_torque_nm(self.position, tensions_n)
+        self._change_mode(rp.FrameType.TORQUE, torque_nm, "torque mode")
+
+    def hold_position(self, position: FloatArray) -> None:
+        """Back to position control, holding ``position`` (axis units: where the encoders are, so that nothing
+        moves)."""
+        turns, _ = self.turns.to_turns(np.asarray(position, dtype=float), np.zeros(len(self.axes)))
+        self._change_mode(rp.FrameType.HOLD, turns, "the return to position control")
+
+    def _change_mode(self, ftype: rp.FrameType, values: FloatArray, what: str) -> None:
+        """Send TORQUE or HOLD now (each axis' value, in binding order); again until the relay acknowledges it,
+        else fault. Never blocks. A change asked for while another is unacknowledged replaces it."""
+        self._cancel_mode_change()
+        payload = rp.encode_values(self.mask, np.asarray(values, dtype=float)[self.order].tolist())
+        if self._link is None or self._link.is_closing():
+            raise TransportError(f"{self.name}: the relay's port {self.opts.port} is closed: cannot ask for {what}")
+        first = self._send_acked(ftype, payload)
+        self._mode_change = asyncio.get_running_loop().create_task(self._confirm(ftype, payload, what, first),
+                                                                   name=f"{self.name}-relay-{ftype.name.lower()}")
+
+    async def _confirm(self, ftype: rp.FrameType, payload: bytes, what: str, first: asyncio.Future[None]) -> None:
+        try:
+            await self._request(ftype, payload, what, first, starting=False)
+        except TransportError as exc:
+            self._fail(str(exc))
+
+    def _cancel_mode_change(self) -> None:
+        if self._mode_change is not None:
+            self._mode_change.cancel()
+            self._mode_change = None
+
     def estop(self) -> None:
         self.armed = False
+        self._cancel_mode_change()  # a TORQUE asked for again after this would be a winch told to pull
         self._send(rp.FrameType.IDLE, self.mask_bytes)
 
     # ----- what the relay sends -------------------------------------------------------------------------------
@@ -413,12 +469,21 @@ class ArduinoUartTransport(Transport):
         return relay_budget(self.opts, self.axes, self.slots)
 
     @classmethod
+    def simulated_device(cls, axis: AxisSettings) -> dict[str, Any]:
+        return turns_device(axis)
+
+    @classmethod
     def simulator(cls, name: str, options: BaseModel, axes: Sequence[AxisBinding],
                   settings: Settings | None = None) -> Simulator:
         from tether.daemon.sim.relay_sim import RelaySimulator  # late: the simulator imports this module
 
         assert isinstance(options, ArduinoUartOptions)
-        return RelaySimulator(options, axes)
+        if options.truth is None:
+            return RelaySimulator(options, axes)
+        from tether.daemon.sim.cable_truth import TorqueWinches, machine_for  # late: the planner's geometry
+
+        return RelaySimulator(options, axes, winches=TorqueWinches(name, machine_for(settings, name, options.truth),
+                                                                   axes))
 
 
 def relay_budget(opts: ArduinoUartOptions, axes: Sequence[AxisBinding], slots: Sequence[int]) -> WireBudget:
