@@ -155,7 +155,8 @@ class FaultsResult(BaseModel):
 
 class SimStateResult(BaseModel):
     transports: dict[str, dict[str, Any]] = Field(description="per simulated transport: what its devices show now "
-                                                  "(a true cable machine's effector, each node's control mode)")
+                                                  "(a true cable machine's effector, each ODrive node's or relay "
+                                                  "slot's state and control mode)")
 
 
 #: The methods tetherd adds under --sim (the service's routes, the protocol reference).
@@ -163,5 +164,5 @@ SIM_METHODS = {
     "sim.inject": MethodSpec(InjectParams, InjectResult, "control", "make a simulated device show a fault (--sim)"),
     "sim.faults": MethodSpec(NoParams, FaultsResult, "read", "the faults each simulated transport can show (--sim)"),
     "sim.state": MethodSpec(NoParams, SimStateResult, "read", "what the simulated devices show now: a true cable "
-                            "machine's effector position, each node's mode (--sim)"),
+                            "machine's effector position, each ODrive node's or relay slot's mode (--sim)"),
 }
