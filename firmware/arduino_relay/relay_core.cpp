@@ -158,79 +158,60 @@ size_t put_text(const char* text, char* out) {
   return n;
 }
 
-// "<command> <motor>", the start of every motor command.
-size_t command(char name, uint8_t motor, char* out) {
+// "<name> <motor>", then " <value>" for each value with its decimals, then `tail`; 0 when a value cannot be printed.
+size_t motor_command(char name, uint8_t motor, const float* values, const uint8_t* decimals, uint8_t count,
+                     const char* tail, char* out) {
   out[0] = name;
   out[1] = ' ';
   out[2] = static_cast<char>('0' + motor);
-  return 3;
+  size_t n = 3;
+  for (uint8_t i = 0; i < count; ++i) {
+    out[n++] = ' ';
+    size_t w = format_fixed(values[i], decimals[i], out + n);
+    if (!w) return 0;
+    n += w;
+  }
+  return n + put_text(tail, out + n);
 }
 
-// "w axis<motor><property>", the start of every property write.
-size_t axis_property(uint8_t motor, const char* property, char* out) {
+// "w axis<motor><property><value>\n", a property write.
+size_t property_line(uint8_t motor, const char* property, uint32_t value, char* out) {
   size_t n = put_text("w axis", out);
   out[n++] = static_cast<char>('0' + motor);
-  return n + put_text(property, out + n);
-}
-
-// " <value>" with `decimals` digits; 0 when it cannot be printed.
-size_t put_value(float value, uint8_t decimals, char* out) {
-  out[0] = ' ';
-  size_t w = format_fixed(value, decimals, out + 1);
-  return w ? w + 1 : 0;
+  n += put_text(property, out + n);
+  n += put_uint(value, out + n);
+  out[n++] = '\n';
+  return n;
 }
 
 }  // namespace
 
 size_t setpoint_line(uint8_t motor, float pos_turns, float vel_turns_s, char* out) {
-  size_t n = command('p', motor, out);
-  size_t w = put_value(pos_turns, POS_DECIMALS, out + n);
-  if (!w) return 0;
-  n += w;
-  w = put_value(vel_turns_s, VEL_DECIMALS, out + n);
-  if (!w) return 0;
-  n += w;
-  out[n++] = '\n';
-  return n;
+  const float values[] = {pos_turns, vel_turns_s};
+  const uint8_t decimals[] = {POS_DECIMALS, VEL_DECIMALS};
+  return motor_command('p', motor, values, decimals, 2, "\n", out);
 }
 
-size_t poll_line(uint8_t motor, char* out) {
-  size_t n = command('f', motor, out);
-  out[n++] = '\n';
-  return n;
-}
+size_t poll_line(uint8_t motor, char* out) { return motor_command('f', motor, nullptr, nullptr, 0, "\n", out); }
 
 size_t state_line(uint8_t motor, uint8_t state, char* out) {
-  size_t n = axis_property(motor, ".requested_state ", out);
-  n += put_uint(state, out + n);
-  out[n++] = '\n';
-  return n;
+  return property_line(motor, ".requested_state ", state, out);
 }
 
 size_t torque_line(uint8_t motor, float torque_nm, char* out) {
-  size_t n = command('c', motor, out);
-  size_t w = put_value(torque_nm, TORQUE_DECIMALS, out + n);
-  if (!w) return 0;
-  n += w;
-  out[n++] = '\n';
-  return n;
+  const uint8_t decimals[] = {TORQUE_DECIMALS};
+  return motor_command('c', motor, &torque_nm, decimals, 1, "\n", out);
 }
 
 size_t control_mode_line(uint8_t motor, uint8_t mode, char* out) {
-  size_t n = axis_property(motor, ".controller.config.control_mode ", out);
-  n += put_uint(mode, out + n);
-  out[n++] = '\n';
-  return n;
+  return property_line(motor, ".controller.config.control_mode ", mode, out);
 }
 
-size_t zero_torque_line(uint8_t motor, char* out) { return axis_property(motor, ".controller.input_torque 0\n", out); }
+size_t zero_torque_line(uint8_t motor, char* out) { return property_line(motor, ".controller.input_torque ", 0, out); }
 
 size_t hold_line(uint8_t motor, float pos_turns, char* out) {
-  size_t n = command('p', motor, out);
-  size_t w = put_value(pos_turns, POS_DECIMALS, out + n);
-  if (!w) return 0;
-  n += w;
-  return n + put_text(" 0 0\n", out + n);
+  const uint8_t decimals[] = {POS_DECIMALS};
+  return motor_command('p', motor, &pos_turns, decimals, 1, " 0 0\n", out);
 }
 
 bool parse_feedback_line(const char* line, size_t n, float* pos, float* vel) {
