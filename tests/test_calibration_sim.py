@@ -2,7 +2,8 @@
 
 The host side here is plain python-can on the simulator's virtual bus, frames as devices.md documents them: each
 node to closed loop, Set_Controller_Mode(torque, passthrough), Set_Input_Torque; the encoder estimates then show
-each cable's length, tight at the tension the torque makes, with the effector held where it hung."""
+each cable's length, tight at the tension the torque makes, with the effector held where it hung. A winch pulls with
+the torque that reels in: negative on printer9, whose motors turn forward as they pay out."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import can
 import numpy as np
 import pytest
 
+from tether.daemon.plugins import transport_class
 from tether.daemon.settings import load_settings
 from tether.daemon.sim.cable_truth import TrueMachine
 from tether.daemon.sim.odrive_can import OdriveCanSimulator
@@ -71,14 +73,14 @@ def test_torque_mode_reads_the_true_cables_tight_at_their_tension() -> None:
     sim, names = simulator()
     settings = load_settings(CONFIG)
     radius_m = [1.0 / (2 * math.pi * settings.axes[n].turns_per_unit()) / 1000.0 for n in names]
-    turns = asyncio.run(torque_readings(sim, [TENSION_N * r for r in radius_m]))
+    turns = asyncio.run(torque_readings(sim, [-TENSION_N * r for r in radius_m]))
     assert sorted(turns) == sorted(n.node_id for n in sim.nodes)
     read_mm, _ = sim.turns.from_turns(np.array([turns[n.node_id] for n in sim.nodes]), np.zeros(len(names)))
     truth = TrueMachine(GcodeOptions.model_validate(settings.planner.options), TruthOptions.model_validate(TRUTH))
     # Held where it hung from the cables at home when the winches let go of position control.
     held = truth.pose(truth.free_lengths(np.array([settings.axes[n].home_mm for n in names])))  # type: ignore[union-attr]
-    assert sim.held is not None
-    np.testing.assert_allclose(sim.held, held, atol=1e-6)
+    assert sim.winches is not None and sim.winches.held is not None
+    np.testing.assert_allclose(sim.winches.held, held, atol=1e-6)
     expected = truth.tight_readings(held, TENSION_N)
     np.testing.assert_allclose(read_mm, expected, atol=1e-3)
     # cable3's reading: its free length (the distance, less the stretch at 10 N) plus its encoder's zero error.
@@ -86,14 +88,22 @@ def test_torque_mode_reads_the_true_cables_tight_at_their_tension() -> None:
     assert read_mm[2] - free == pytest.approx(12.5, abs=1e-3)
 
 
-def test_a_truth_without_the_gcode_planner_or_with_unknown_cables_is_refused() -> None:
-    with pytest.raises(TransportError, match="truth: truth names cables the planner does not have: cable10"):
-        simulator({"zero_offset_mm": {"cable10": 1.0}})
-    settings = load_settings(CONFIG)
-    options = OdriveCanOptions.model_validate({**settings.transports["winches"].options, "truth": {}})
+@pytest.mark.parametrize("config", [CONFIG, CONFIG.parent / "printer9.toml"], ids=["odrive_can", "arduino_uart"])
+def test_a_truth_without_the_gcode_planner_or_with_unknown_cables_is_refused(config: Path) -> None:
+    settings = load_settings(config)
+    section = settings.transports["winches"]
+    cls = transport_class(section.kind)
     axes = [b for _, b in bound_axes(settings.axes, "winches")]
+    unknown = cls.Options.model_validate({**section.options, "truth": {"zero_offset_mm": {"cable10": 1.0}}})
+    with pytest.raises(TransportError, match=r"^transports\.winches\.options\.truth: truth names cables the "
+                                             "planner does not have: cable10$"):
+        cls.simulator("winches", unknown, axes, settings)
+    options = cls.Options.model_validate({**section.options, "truth": {}})
     with pytest.raises(TransportError, match="a true machine needs the G-code planner's settings"):
-        OdriveCanTransport.simulator("winches", options, axes, None)
+        cls.simulator("winches", options, axes, None)
+    with pytest.raises(ValueError, match=r"^winches: a true machine needs every cable on this transport \(cable9 "
+                                         r"are not\)$"):
+        cls.simulator("winches", options, axes[:8], settings)
 
 
 def test_the_transport_holds_tension_then_position_without_moving() -> None:

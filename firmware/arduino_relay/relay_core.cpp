@@ -150,43 +150,68 @@ size_t format_fixed(float value, uint8_t decimals, char* out) {
   return n + decimals;
 }
 
-size_t setpoint_line(uint8_t motor, float pos_turns, float vel_turns_s, char* out) {
-  size_t n = 0;
-  out[n++] = 'p';
-  out[n++] = ' ';
-  out[n++] = static_cast<char>('0' + motor);
-  out[n++] = ' ';
-  size_t w = format_fixed(pos_turns, POS_DECIMALS, out + n);
-  if (!w) return 0;
-  n += w;
-  out[n++] = ' ';
-  w = format_fixed(vel_turns_s, VEL_DECIMALS, out + n);
-  if (!w) return 0;
-  n += w;
-  out[n++] = '\n';
+namespace {
+
+size_t put_text(const char* text, char* out) {
+  size_t n = strlen(text);
+  memcpy(out, text, n);
   return n;
 }
 
-size_t poll_line(uint8_t motor, char* out) {
-  out[0] = 'f';
+// "<name> <motor>", then " <value>" for each value with its decimals, then `tail`; 0 when a value cannot be printed.
+size_t motor_command(char name, uint8_t motor, const float* values, const uint8_t* decimals, uint8_t count,
+                     const char* tail, char* out) {
+  out[0] = name;
   out[1] = ' ';
   out[2] = static_cast<char>('0' + motor);
-  out[3] = '\n';
-  return 4;
+  size_t n = 3;
+  for (uint8_t i = 0; i < count; ++i) {
+    out[n++] = ' ';
+    size_t w = format_fixed(values[i], decimals[i], out + n);
+    if (!w) return 0;
+    n += w;
+  }
+  return n + put_text(tail, out + n);
 }
 
-size_t state_line(uint8_t motor, uint8_t state, char* out) {
-  static const char head[] = "w axis";
-  static const char middle[] = ".requested_state ";
-  size_t n = 0;
-  memcpy(out, head, sizeof head - 1);
-  n += sizeof head - 1;
+// "w axis<motor><property><value>\n", a property write.
+size_t property_line(uint8_t motor, const char* property, uint32_t value, char* out) {
+  size_t n = put_text("w axis", out);
   out[n++] = static_cast<char>('0' + motor);
-  memcpy(out + n, middle, sizeof middle - 1);
-  n += sizeof middle - 1;
-  n += put_uint(state, out + n);
+  n += put_text(property, out + n);
+  n += put_uint(value, out + n);
   out[n++] = '\n';
   return n;
+}
+
+}  // namespace
+
+size_t setpoint_line(uint8_t motor, float pos_turns, float vel_turns_s, char* out) {
+  const float values[] = {pos_turns, vel_turns_s};
+  const uint8_t decimals[] = {POS_DECIMALS, VEL_DECIMALS};
+  return motor_command('p', motor, values, decimals, 2, "\n", out);
+}
+
+size_t poll_line(uint8_t motor, char* out) { return motor_command('f', motor, nullptr, nullptr, 0, "\n", out); }
+
+size_t state_line(uint8_t motor, uint8_t state, char* out) {
+  return property_line(motor, ".requested_state ", state, out);
+}
+
+size_t torque_line(uint8_t motor, float torque_nm, char* out) {
+  const uint8_t decimals[] = {TORQUE_DECIMALS};
+  return motor_command('c', motor, &torque_nm, decimals, 1, "\n", out);
+}
+
+size_t control_mode_line(uint8_t motor, uint8_t mode, char* out) {
+  return property_line(motor, ".controller.config.control_mode ", mode, out);
+}
+
+size_t zero_torque_line(uint8_t motor, char* out) { return property_line(motor, ".controller.input_torque ", 0, out); }
+
+size_t hold_line(uint8_t motor, float pos_turns, char* out) {
+  const uint8_t decimals[] = {POS_DECIMALS};
+  return motor_command('p', motor, &pos_turns, decimals, 1, " 0 0\n", out);
 }
 
 bool parse_feedback_line(const char* line, size_t n, float* pos, float* vel) {
@@ -260,24 +285,30 @@ void RelayCore::poll_slot(uint8_t slot) {
   to_board_text(board_of(slot), line, poll_line(motor_of(slot), line));
 }
 
-bool RelayCore::handle_setpoint(const Frame& frame) {
+bool RelayCore::slot_payload(const Frame& frame, uint8_t per_slot, uint16_t* mask) {
   if (frame.len < 2) return false;
-  uint16_t mask = get_u16(frame.payload);
-  if (mask >> SLOTS) return false;
+  *mask = get_u16(frame.payload);
+  if (*mask >> SLOTS) return false;
   uint8_t count = 0;
-  for (uint8_t s = 0; s < SLOTS; ++s) count += (mask >> s) & 1;
-  if (frame.len != 2 + 8 * count) return false;
+  for (uint8_t s = 0; s < SLOTS; ++s) count = static_cast<uint8_t>(count + ((*mask >> s) & 1));
+  return frame.len == 2 + per_slot * count;
+}
+
+bool RelayCore::handle_setpoint(const Frame& frame) {
+  uint16_t mask;
+  if (!slot_payload(frame, 8, &mask)) return false;
   uint16_t polled = 0;
   uint8_t k = 0;
   for (uint8_t s = 0; s < SLOTS; ++s) {
     if (!((mask >> s) & 1)) continue;
     const uint8_t* pair = frame.payload + 2 + 8 * k++;
     if (!wired(s)) continue;
+    polled |= static_cast<uint16_t>(1u << s);
+    if ((torque_mask >> s) & 1) continue;  // `p` would switch it back to position control: polled only
     char line[40];
     size_t n = setpoint_line(motor_of(s), get_f32(pair), get_f32(pair + 4), line);
     if (!n) return false;  // a value no `p` line can carry: the host broke its limits
     to_board_text(board_of(s), line, n);
-    polled |= static_cast<uint16_t>(1u << s);
   }
   // One `f` per board: the first slot after the one polled last, else the board's first slot (round robin).
   for (uint8_t b = 0; b < boards_; ++b) {
@@ -295,11 +326,45 @@ bool RelayCore::handle_setpoint(const Frame& frame) {
   return true;
 }
 
+bool RelayCore::handle_mode(const Frame& frame) {
+  uint16_t mask;
+  if (!slot_payload(frame, 4, &mask)) return false;
+  bool pull = frame.type == TORQUE;
+  char line[MAX_MODE_LINE];
+  // Every value printed before any line is queued: a frame is refused whole, never half done.
+  for (uint8_t k = 0; 2 + 4 * k < frame.len; ++k) {
+    float value = get_f32(frame.payload + 2 + 4 * k);
+    if (!(pull ? torque_line(0, value, line) : hold_line(0, value, line))) return false;
+  }
+  uint16_t done = 0;
+  uint8_t k = 0;
+  for (uint8_t s = 0; s < SLOTS; ++s) {
+    if (!((mask >> s) & 1)) continue;
+    float value = get_f32(frame.payload + 2 + 4 * k++);
+    if (!wired(s)) continue;
+    uint8_t b = board_of(s), m = motor_of(s);
+    if (pull) {
+      to_board_text(b, line, torque_line(m, value, line));
+    } else {
+      to_board_text(b, line, control_mode_line(m, CONTROL_POSITION, line));
+      to_board_text(b, line, hold_line(m, value, line));
+    }
+    done |= static_cast<uint16_t>(1u << s);
+  }
+  torque_mask = pull ? static_cast<uint16_t>(torque_mask | done) : static_cast<uint16_t>(torque_mask & ~done);
+  ack(frame);
+  return true;
+}
+
 void RelayCore::handle(const Frame& frame) {
   bool ok = true;
   switch (frame.type) {
     case SETPOINT:
       ok = handle_setpoint(frame);
+      break;
+    case TORQUE:
+    case HOLD:
+      ok = handle_mode(frame);
       break;
     case POLL:
     case ARM:
@@ -318,16 +383,23 @@ void RelayCore::handle(const Frame& frame) {
         break;
       }
       bool arm = frame.type == ARM;
-      char line[40];
+      char line[MAX_MODE_LINE];
       if (arm) {
         for (uint8_t b = 0; b < boards_; ++b)
           if ((slots >> (b * MOTORS_PER_BOARD)) & 0x3) to_board_text(b, "sc\n", 3);
         tripped = false;
       }
-      for (uint8_t s = 0; s < SLOTS; ++s)
-        if ((slots >> s) & 1)
-          to_board_text(board_of(s), line, state_line(motor_of(s), arm ? AXIS_CLOSED_LOOP : AXIS_IDLE, line));
+      for (uint8_t s = 0; s < SLOTS; ++s) {
+        if (!((slots >> s) & 1)) continue;
+        uint8_t b = board_of(s), m = motor_of(s);
+        if (arm) {  // a motor idled while it pulled is never armed pulling
+          to_board_text(b, line, zero_torque_line(m, line));
+          to_board_text(b, line, control_mode_line(m, CONTROL_POSITION, line));
+        }
+        to_board_text(b, line, state_line(m, arm ? AXIS_CLOSED_LOOP : AXIS_IDLE, line));
+      }
       armed_mask = arm ? static_cast<uint16_t>(armed_mask | slots) : static_cast<uint16_t>(armed_mask & ~slots);
+      torque_mask = static_cast<uint16_t>(torque_mask & ~slots);
       ack(frame);
       break;
     }
@@ -398,10 +470,11 @@ void RelayCore::flush_feedback() {
 }
 
 void RelayCore::trip() {
-  char line[40];
+  char line[MAX_MODE_LINE];
   for (uint8_t b = 0; b < boards_; ++b)
     for (uint8_t m = 0; m < MOTORS_PER_BOARD; ++m) to_board_text(b, line, state_line(m, AXIS_IDLE, line));
   armed_mask = 0;
+  torque_mask = 0;
   tripped = true;
   error(WATCHDOG, NO_BOARD, 0);
 }
