@@ -1,4 +1,6 @@
-# Every target creates .venv when it is missing; only Python 3.11+ is needed on the machine.
+# Every target creates .venv when it is missing; only Python 3.11+ is needed on the machine. --no-compile: Python
+# compiles the modules a process imports as it first imports them, not all of every package at install (half of
+# the install's time).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -11,7 +13,7 @@ $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "tether needs Python 3.11 or newer"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
-	$(BIN)/python -m pip install --quiet -e '.[test,dev,docs,bench,plot,physics,web,browser]'
+	$(BIN)/python -m pip install --quiet --no-compile -e '.[test,dev,docs,bench,plot,physics,web,browser]'
 	touch $(STAMP)
 
 DEMO = $(BIN)/python examples/demo.py --socket $(SOCKET) --web

@@ -91,8 +91,14 @@ def vase(tmp_path: Path, height_mm: float = 0.3) -> Path:
 
 
 def printer(tmp_path: Path, extra: str = "") -> str:
-    return (PRINTER9.read_text() + f'\n[server]\nprogram_dirs = ["{tmp_path}"]\n'
-            f"\n[recorder]\nflush_s = {FLUSH_S}\n{extra}")
+    # The vase starts and ends with 700 mm of z between home and the bed: at printer9's 50 mm/s in z that is most
+    # of a test's half minute; here z goes as fast as x and y (what is recorded is the same).
+    text = PRINTER9.read_text().replace("max_speed_mm_s = 300.0\nmax_accel_mm_s2 = 2500.0\n",
+                                        "max_speed_mm_s = 300.0\nmax_accel_mm_s2 = 2500.0\n"
+                                        "axis_max_speed_mm_s = { x = 300.0, y = 300.0, z = 300.0, e = 120.0 }\n"
+                                        "axis_max_accel_mm_s2 = { x = 3000.0, y = 3000.0, z = 3000.0, e = 10000.0 }\n")
+    assert "axis_max_speed_mm_s" in text
+    return text + f'\n[server]\nprogram_dirs = ["{tmp_path}"]\n\n[recorder]\nflush_s = {FLUSH_S}\n{extra}'
 
 
 def free_port() -> int:

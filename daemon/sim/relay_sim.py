@@ -197,11 +197,14 @@ class RelaySimulator(Simulator):
                 self.core.from_board(index, reply)
 
     def _advance(self, now: float) -> None:
-        """Every board's motors up to ``now``; then the winches in torque control pull on the true machine."""
-        for board in self.boards:
-            board.advance(now)
+        """With a true machine: every board's motors up to ``now``, then the winches in torque control pull on it.
+        Without one nothing is needed here (a board runs its motors up to now as it receives its lines): this runs
+        every pass of the clock, 500 times a second, and stepping every board in it doubled an idle simulator's
+        CPU."""
         if self.winches is None:
             return
+        for board in self.boards:
+            board.advance(now)
         pulling = np.array([bool(board.pulling()[m]) for board, m in self.motor_of])
         moved = self.winches.pull(self._positions(), np.array([board.torque_nm[m] for board, m in self.motor_of]),
                                   pulling)
