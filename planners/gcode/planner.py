@@ -161,6 +161,10 @@ def modal_from_dict(data: dict[str, Any]) -> Modal:
 class GcodePlanner(Planner):
     Options = GcodeOptions
 
+    @classmethod
+    def warm(cls) -> None:
+        import scipy.optimize  # noqa: F401 (the tension check's exact test, which tension.py imports late)
+
     def __init__(self, options: BaseModel, axes: AxisSpec) -> None:
         super().__init__(options, axes)
         assert isinstance(options, GcodeOptions)

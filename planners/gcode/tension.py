@@ -8,7 +8,7 @@ at p + c) is in equilibrium when the forces cancel gravity and the moments about
 (the moment rows matter when cables attach away from the centre; with point attachment they vanish). Such a
 tension set within [t_min, t_max] exists exactly when the non-negative least-squares problem
     A s = b - A t_min,  s + r = t_max - t_min,  s, r >= 0
-has zero residual; NNLS (``nnls.py``) answers that. A cheaper test comes first, for all points at once: the
+has zero residual; scipy's NNLS answers that. A cheaper test comes first, for all points at once: the
 solution closest to the middle of the range; when it is within the bounds the point is fine.
 """
 
@@ -21,7 +21,6 @@ import numpy.typing as npt
 
 from tether.planners.base import FloatArray
 from tether.planners.gcode.cables import CableGeometry
-from tether.planners.gcode.nnls import nnls
 
 GRAVITY_MM_S2 = 9806.65
 #: Residual (N) below which the equilibrium counts as met.
@@ -77,6 +76,10 @@ class TensionCheck:
 
     def solve(self, point: FloatArray) -> TensionResult:
         """The exact test at one point."""
+        # Imported here: only the preflight's rare exact tests need scipy, and importing scipy.optimize with this
+        # module cost the core and tetherd most of a second at start-up.
+        from scipy.optimize import nnls
+
         low, high = self.limits.min_n, self.limits.max_n
         a = self._matrix(point)
         n = a.shape[1]
@@ -86,7 +89,7 @@ class TensionCheck:
         big[rows:, :n] = np.eye(n)
         big[rows:, n:] = np.eye(n)
         rhs = np.concatenate((self._wrench - a @ np.full(n, low), np.full(n, high - low)))
-        solution, residual = nnls(big, rhs, max_iter=50 * n)
+        solution, residual = nnls(big, rhs, maxiter=50 * n)
         tensions = low + solution[:n]
         return TensionResult(bool(residual <= RESIDUAL_N * max(1.0, self._wrench[2])), tensions, float(residual))
 
