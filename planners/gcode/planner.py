@@ -649,10 +649,12 @@ class GcodePlanner(Planner):
 
     def _held_tensions(self, point: tuple[float, float, float]) -> TensionResult:
         """The tensions at ``point``, solved again only when the effector has moved (a machine at rest is sampled
-        every tick of its idle rate)."""
+        every tick of its idle rate). Never the exact test: this runs in the real-time core, and the exact test
+        imports scipy (a second or two of stalled loop under load, the relay's watchdog fired); where the quick
+        solve finds no set in bounds (away from a checked path: calibration's poses) the sample says so."""
         assert self._tension is not None
         if self._held is None or self._held[0] != point:
-            self._held = (point, self._tension.lightest(np.array(point)))
+            self._held = (point, self._tension.lightest(np.array(point), exact=False))
         return self._held[1]
 
     def progress_share(self) -> float:

@@ -93,10 +93,12 @@ class TensionCheck:
         tensions = low + solution[:n]
         return TensionResult(bool(residual <= RESIDUAL_N * max(1.0, self._wrench[2])), tensions, float(residual))
 
-    def lightest(self, point: FloatArray) -> TensionResult:
+    def lightest(self, point: FloatArray, exact: bool = True) -> TensionResult:
         """A tension set for display, near the least the cables may carry: least squares from every cable at
         ``min_n``, clamping the cables that leave the bounds and solving again for the rest (a few tiny solves,
-        microseconds). When that finds no set in bounds, the exact test's set."""
+        microseconds). When that finds no set in bounds, the exact test's set; without ``exact``, the clamped set,
+        not feasible (the real-time core's print sample: the exact test imports scipy, which stalled its loop
+        for seconds under load)."""
         a = self._matrix(point)
         low, high = self.limits.min_n, self.limits.max_n
         t = np.full(a.shape[1], low)
@@ -116,6 +118,9 @@ class TensionCheck:
                 break
             t[out] = np.clip(t[out], low, high)
             free &= ~out
+        if not exact:
+            return TensionResult(False, np.clip(t, low, high), float(np.linalg.norm(a @ np.clip(t, low, high)
+                                                                                 - self._wrench)))
         return self.solve(point)
 
     def infeasible(self, points: FloatArray) -> npt.NDArray[np.intp]:
