@@ -98,3 +98,27 @@ def test_heavier_effectors_need_more_tension(mass: float) -> None:
     top = result.tensions_n[6:]
     u = CableGeometry(ANCHORS, np.zeros((9, 3))).directions(np.array([0.0, 0.0, 1000.0]))
     assert (top[:, None] * u[6:]).sum(axis=0)[2] >= mass * GRAVITY_MM_S2 / 1000 - 1e-6
+
+
+def test_the_quick_tension_set_never_runs_the_exact_test_and_says_when_it_found_none() -> None:
+    """The real-time core's print sample (``exact=False``): at a feasible point the same set as with the exact
+    fallback; at calibration's poses near the volume's edge, where the quick solve finds no set in bounds, a set
+    within the bounds marked not feasible, and the exact test (scipy, whose import stalls the core) not called."""
+    from tests.machine_util import printer9
+    from tether.planners.gcode.calibration import collect_pattern
+    from tether.planners.gcode.options import GcodeOptions
+
+    options = GcodeOptions.model_validate(printer9().planner.options)
+    check = TensionCheck(options.geometry(), options.tension())
+    home = np.array(options.home_mm)
+    assert check.lightest(home).feasible
+    np.testing.assert_allclose(check.lightest(home, exact=False).tensions_n, check.lightest(home).tensions_n)
+    exact_calls: list[np.ndarray] = []
+    solve = check.solve
+    check.solve = lambda point: (exact_calls.append(point), solve(point))[1]  # type: ignore[method-assign]
+    quick = [check.lightest(np.array(pose), exact=False) for pose in collect_pattern(options)]
+    assert exact_calls == []
+    missed = [r for r in quick if not r.feasible]
+    assert missed, "every pose was cleared by the quick solve: the case is not exercised"
+    low, high = options.tension().min_n, options.tension().max_n
+    assert all(np.all((r.tensions_n >= low - 1e-9) & (r.tensions_n <= high + 1e-9)) for r in missed)

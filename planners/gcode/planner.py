@@ -407,7 +407,7 @@ class GcodePlanner(Planner):
         try:
             while store.length_mm <= through_mm or (store.count < wanted and time.perf_counter() < deadline):
                 segments, marks = next(self._batches)
-                self._store.append(segments, marks)
+                store.append(segments, marks)
         except StopIteration:
             self._store.complete = True
         except GcodeError as exc:
@@ -534,10 +534,7 @@ class GcodePlanner(Planner):
 
     def _done_mm(self) -> float:
         """Path length driven from the start of the store (plus the resumed part), for progress."""
-        store, c = self._store, self._runner.cursor
-        if store.count == 0:
-            return self._done_before_mm
-        return self._done_before_mm + store.length_before(c.index) + c.s_mm
+        return self._done_before_mm + self._store.length_before(self._runner.cursor.index) + self._runner.cursor.s_mm
 
     def set_speed(self, factor: float) -> float:
         if not math.isfinite(factor) or factor <= 0.0:

@@ -119,8 +119,8 @@ class TensionCheck:
             t[out] = np.clip(t[out], low, high)
             free &= ~out
         if not exact:
-            return TensionResult(False, np.clip(t, low, high), float(np.linalg.norm(a @ np.clip(t, low, high)
-                                                                                 - self._wrench)))
+            t = np.clip(t, low, high)
+            return TensionResult(False, t, float(np.linalg.norm(a @ t - self._wrench)))
         return self.solve(point)
 
     def infeasible(self, points: FloatArray) -> npt.NDArray[np.intp]:
